@@ -1,0 +1,39 @@
+# Every target that runs code first creates (or reuses) .venv and installs the project into it.
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/build/jax_cache
+export MPLBACKEND := Agg
+
+.PHONY: train test test-slow bench lint clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+train: $(STAMP)
+	$(BIN)/python -m experiments.train --preset cpu-demo
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+bench: $(STAMP)
+	$(BIN)/python -m experiments.bench_envs
+	$(BIN)/python -m experiments.bench_matching
+	$(BIN)/python -m experiments.bench_cnml
+	$(BIN)/python -m experiments.bench_learners
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+clean:
+	rm -rf $(VENV) build runs *.egg-info .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,23 @@
+"""Test-wide strictness and speed settings.
+
+- float32 only (x64 off) so tests see the precision users get;
+- rank promotion raises, so silent broadcasting bugs fail loudly;
+- JAX's persistent compilation cache under build/, so reruns skip compiles.
+"""
+
+import os
+
+os.environ.setdefault("JAX_ENABLE_X64", "0")
+os.environ.setdefault("MPLBACKEND", "Agg")
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(os.path.dirname(os.path.dirname(__file__)), "build", "jax_cache"),
+)
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", False)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
