@@ -1,0 +1,233 @@
+"""The goal-env contract shared by every MJX environment of this package.
+
+A `GoalEnv` is a brax `Env` (so brax wrappers accept it) whose `State.info` carries
+`achieved_goal`, `goal`, `success` and `steps`. Subclasses implement only the physics:
+
+    _reset_physics(rng)            -> (pipeline_state, raw_obs [obs_size], achieved_goal [goal_size])
+    _step_physics(pipeline_state, action) -> (pipeline_state, raw_obs, achieved_goal)
+
+and everything goal-related (goal injection, success, sparse reward, time limit, action
+sanitising, the [obs, achieved_goal, goal] policy observation) lives here, once.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import Env, State
+
+__all__ = ["GoalEnv", "GoalEnvSpec", "State", "register", "make", "names", "auto_reset"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalEnvSpec:
+    """Static facts of a goal env (SPEC §1). Tuples so that the spec is hashable."""
+
+    name: str
+    obs_size: int  # raw observation, without achieved goal and goal
+    action_size: int
+    goal_size: int
+    horizon: int
+    success_radius: float
+    final_goal: tuple[float, ...]
+    goal_low: tuple[float, ...]
+    goal_high: tuple[float, ...]
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+
+    def __post_init__(self):
+        for field in ("final_goal", "goal_low", "goal_high"):
+            if len(getattr(self, field)) != self.goal_size:
+                raise ValueError(f"{self.name}: {field} must have goal_size={self.goal_size} entries")
+        for field in ("action_low", "action_high"):
+            if len(getattr(self, field)) != self.action_size:
+                raise ValueError(
+                    f"{self.name}: {field} must have action_size={self.action_size} entries"
+                )
+
+
+class GoalEnv(Env, abc.ABC):
+    """Goal-conditioned MJX env. `reset`/`step` are pure and `jax.vmap`-able."""
+
+    spec: GoalEnvSpec
+
+    # ---- physics, per subclass -------------------------------------------------------------
+    @abc.abstractmethod
+    def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array, jax.Array]: ...
+
+    @abc.abstractmethod
+    def _step_physics(self, pipeline_state: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array]: ...
+
+    # ---- brax Env contract ------------------------------------------------------------------
+    @property
+    def observation_size(self) -> int:
+        """Size of the policy observation [obs, achieved_goal, goal]."""
+        return self.spec.obs_size + 2 * self.spec.goal_size
+
+    @property
+    def action_size(self) -> int:
+        return self.spec.action_size
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        """Fresh random start with the env's final goal."""
+        return self.reset_with_goal(rng, self.final_goal)
+
+    def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
+        """Fresh random start with `goal` [goal_size]."""
+        goal = self._check_goal(goal)
+        pipeline_state, raw_obs, ag = self._reset_physics(rng)
+        success = self.is_success(ag, goal)
+        zero = jnp.zeros((), jnp.float32)
+        return State(
+            pipeline_state=pipeline_state,
+            obs=self._policy_obs(raw_obs, ag, goal),
+            reward=zero,
+            done=zero,
+            metrics={"nan_actions": zero},
+            info={
+                "achieved_goal": ag,
+                "goal": goal,
+                "success": success.astype(jnp.float32),
+                "steps": jnp.zeros((), jnp.int32),
+            },
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One env step. Actions are clipped to the box; NaN actions become zeros (counted in
+        `metrics["nan_actions"]`; under `jax_debug_nans` they raise instead)."""
+        action = jnp.asarray(action, jnp.float32)
+        if action.shape != (self.spec.action_size,):
+            raise ValueError(
+                f"{self.spec.name}: action shape {action.shape} != ({self.spec.action_size},); "
+                "vmap the env for batches"
+            )
+        bad = jnp.any(jnp.isnan(action))
+        action = jnp.where(jnp.isnan(action), 0.0, action)
+        action = jnp.clip(action, self.action_low, self.action_high)
+        pipeline_state, raw_obs, ag = self._step_physics(state.pipeline_state, action)
+        goal = state.info["goal"]
+        success = self.is_success(ag, goal).astype(jnp.float32)
+        steps = state.info["steps"] + 1
+        return state.replace(
+            pipeline_state=pipeline_state,
+            obs=self._policy_obs(raw_obs, ag, goal),
+            reward=success - 1.0,  # sparse: 0 on success, −1 otherwise (HER convention)
+            done=(steps >= self.spec.horizon).astype(jnp.float32),
+            metrics={"nan_actions": state.metrics["nan_actions"] + bad.astype(jnp.float32)},
+            info={**state.info, "achieved_goal": ag, "success": success, "steps": steps},
+        )
+
+    # ---- goal-env extras --------------------------------------------------------------------
+    def with_goal(self, state: State, goal: jax.Array) -> State:
+        """Replace the goal; only the goal part of obs and the success flag change."""
+        goal = self._check_goal(goal)
+        ag = state.info["achieved_goal"]
+        raw = state.obs[..., : self.spec.obs_size]
+        return state.replace(
+            obs=self._policy_obs(raw, ag, goal),
+            info={
+                **state.info,
+                "goal": goal,
+                "success": self.is_success(ag, goal).astype(jnp.float32),
+            },
+        )
+
+    def is_success(self, achieved_goal: jax.Array, goal: jax.Array) -> jax.Array:
+        """‖ag − g‖ ≤ success_radius, over the last axis (broadcasts over leading axes)."""
+        return jnp.linalg.norm(achieved_goal - goal, axis=-1) <= self.spec.success_radius
+
+    @property
+    def goal_size(self) -> int:
+        return self.spec.goal_size
+
+    @property
+    def horizon(self) -> int:
+        return self.spec.horizon
+
+    @property
+    def success_radius(self) -> float:
+        return self.spec.success_radius
+
+    @property
+    def final_goal(self) -> jax.Array:
+        return jnp.asarray(self.spec.final_goal, jnp.float32)
+
+    @property
+    def goal_low(self) -> jax.Array:
+        return jnp.asarray(self.spec.goal_low, jnp.float32)
+
+    @property
+    def goal_high(self) -> jax.Array:
+        return jnp.asarray(self.spec.goal_high, jnp.float32)
+
+    @property
+    def action_low(self) -> jax.Array:
+        return jnp.asarray(self.spec.action_low, jnp.float32)
+
+    @property
+    def action_high(self) -> jax.Array:
+        return jnp.asarray(self.spec.action_high, jnp.float32)
+
+    def _policy_obs(self, raw_obs: jax.Array, ag: jax.Array, goal: jax.Array) -> jax.Array:
+        return jnp.concatenate([raw_obs, ag, goal], axis=-1).astype(jnp.float32)
+
+    def _check_goal(self, goal: jax.Array) -> jax.Array:
+        goal = jnp.asarray(goal, jnp.float32)
+        if goal.shape[-1:] != (self.spec.goal_size,):
+            raise ValueError(
+                f"{self.spec.name}: goal shape {goal.shape} must end in goal_size={self.spec.goal_size}"
+            )
+        return goal
+
+
+def auto_reset(
+    env: GoalEnv, state: State, rng: jax.Array, goals: jax.Array
+) -> State:
+    """Batched auto-reset for a curriculum: every env whose `done` is set gets a fresh random
+    start and the caller's goal (brax's AutoResetWrapper would restore its first cached start).
+
+    state: batched State with leading axis [E]; rng: key; goals: [E, goal_size].
+    """
+    n = state.done.shape[0]
+    if goals.shape != (n, env.goal_size):
+        raise ValueError(f"goals shape {goals.shape} != ({n}, {env.goal_size})")
+    fresh = jax.vmap(env.reset_with_goal)(jax.random.split(rng, n), goals)
+    done = state.done > 0
+
+    def pick(new, old):
+        mask = done.reshape((n,) + (1,) * (old.ndim - 1))
+        return jnp.where(mask, new, old)
+
+    return jax.tree.map(pick, fresh, state)
+
+
+# ---- registry -------------------------------------------------------------------------------
+_REGISTRY: dict[str, Callable[..., GoalEnv]] = {}
+
+
+def register(name: str, factory: Callable[..., GoalEnv]) -> None:
+    if name in _REGISTRY:
+        raise ValueError(f"env {name!r} is already registered")
+    _REGISTRY[name] = factory
+
+
+def names() -> tuple[str, ...]:
+    """Registered env names, sorted."""
+    return tuple(sorted(_REGISTRY))
+
+
+def make(name: str, **overrides: Any) -> GoalEnv:
+    """Build the env `name`; `overrides` go to its config (unknown keys raise)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown env {name!r}; known envs: {', '.join(names())}")
+    return _REGISTRY[name](**overrides)
+
