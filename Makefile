@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 train: $(STAMP)
-	$(BIN)/python -m experiments.train --preset cpu-demo
+	$(BIN)/python -m experiments.train --demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,0 +1,138 @@
+"""The paper's plots for a run directory:  python -m experiments.plot RUN_DIR [RUN_DIR ...]
+
+- success.png: eval/success_rate vs env steps;
+- curriculum.png: curriculum goals over time on the maze map (paper Fig. 3);
+- heatmaps.png: p_CNML(e=1|s) uncertainty and f_φ(s, final goal) over the maze (paper Fig. 2).
+
+`draw_all` (called at the end of training) also saves the heat-map grids to maps.npz so that
+this script can redraw everything from files alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def load_records(run_dir: str) -> list[dict]:
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _grid(low, high, n=64):
+    xs = np.linspace(low[0], high[0], n)
+    ys = np.linspace(low[1], high[1], n)
+    xx, yy = np.meshgrid(xs, ys)
+    return xx, yy, np.stack([xx.ravel(), yy.ravel()], -1).astype(np.float32)
+
+
+def compute_maps(program, state, n: int = 64) -> dict:
+    """Grids of p_CNML and f over the first two goal coordinates (others at the final goal)."""
+    import jax
+    import jax.numpy as jnp
+
+    from outpace_jax import potential
+
+    env = program.env
+    low, high = np.asarray(env.goal_low), np.asarray(env.goal_high)
+    xx, yy, pts = _grid(low, high, n)
+    final = np.asarray(env.final_goal)
+    q = np.tile(final, (pts.shape[0], 1))
+    q[:, :2] = pts
+    q = jnp.asarray(q)
+    free = np.asarray(env.is_free(q[:, :2])) if hasattr(env, "is_free") else np.ones(len(q), bool)
+
+    @jax.jit
+    def maps(state, q):
+        p = program.p_cnml(state, q, jax.random.PRNGKey(0))
+        goal = jnp.broadcast_to(env.final_goal, q.shape)
+        f = potential.value(state.potential, program.scale_goal(q), program.scale_goal(goal))
+        return p, f
+
+    p, f = maps(state, q)
+    return {"xx": xx, "yy": yy, "p": np.asarray(p).reshape(xx.shape),
+            "f": np.asarray(f).reshape(xx.shape), "free": free.reshape(xx.shape),
+            "final_goal": final, "low": low, "high": high}
+
+
+def _walls(ax, maps):
+    wall = np.ma.masked_where(maps["free"], np.ones_like(maps["xx"]))
+    ax.pcolormesh(maps["xx"], maps["yy"], wall, cmap="Greys", vmin=0, vmax=1.5, shading="auto")
+
+
+def redraw(run_dir: str) -> list[str]:
+    """Draw every plot whose inputs exist in run_dir; returns the written paths."""
+    records = load_records(run_dir)
+    out = []
+    evals = [(r["env_steps"], r["eval/success_rate"]) for r in records if "eval/success_rate" in r]
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    if evals:
+        x, y = zip(*evals, strict=True)
+        ax.plot(x, y, marker="o")
+    ax.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.05, 1.05),
+           title=os.path.basename(os.path.normpath(run_dir)))
+    ax.grid(alpha=0.3)
+    path = os.path.join(run_dir, "success.png")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    out.append(path)
+
+    maps_path = os.path.join(run_dir, "maps.npz")
+    maps = dict(np.load(maps_path)) if os.path.exists(maps_path) else None
+    goals = [(r["env_steps"], np.asarray(r["goals"])) for r in records if "goals" in r]
+    if goals:
+        fig, ax = plt.subplots(figsize=(4.5, 4.5))
+        if maps is not None:
+            _walls(ax, maps)
+            ax.plot(*maps["final_goal"][:2], "r*", ms=14, label="final goal")
+        steps = np.concatenate([np.full(len(g), s) for s, g in goals])
+        pts = np.concatenate([g for _, g in goals])
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=steps, s=6, cmap="viridis")
+        fig.colorbar(sc, ax=ax, label="env steps")
+        ax.set(title="curriculum goals", aspect="equal")
+        path = os.path.join(run_dir, "curriculum.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        out.append(path)
+
+    if maps is not None:
+        fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+        for ax, key, title in ((axes[0], "p", "p_CNML(e=1|s)"),
+                               (axes[1], "f", "f_φ(s, final goal)")):
+            val = np.ma.masked_where(~maps["free"], maps[key])
+            im = ax.pcolormesh(maps["xx"], maps["yy"], val, shading="auto", cmap="viridis")
+            fig.colorbar(im, ax=ax)
+            ax.plot(*maps["final_goal"][:2], "r*", ms=12)
+            ax.set(title=title, aspect="equal")
+        path = os.path.join(run_dir, "heatmaps.png")
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        out.append(path)
+    return out
+
+
+def draw_all(run_dir: str, program, state) -> list[str]:
+    np.savez(os.path.join(run_dir, "maps.npz"), **compute_maps(program, state))
+    return redraw(run_dir)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dirs", nargs="+")
+    for run_dir in ap.parse_args().run_dirs:
+        for path in redraw(run_dir):
+            print(path)
+
+
+if __name__ == "__main__":
+    main()

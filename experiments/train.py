@@ -1,0 +1,144 @@
+"""Train OUTPACE on one env:  python -m experiments.train --env PointUMaze --seed 0
+
+This file is the host side (the one place where Python meets jitted code): it builds the
+`Program`, runs the schedule round by round through the jitted `Runner`, shows progress, writes
+JSONL/CSV/TensorBoard logs and orbax checkpoints, and draws the plots at the end.
+`--resume DIR` continues a run from its latest checkpoint (bit-identical on CPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from outpace_jax import checkpoint
+from outpace_jax.config import TrainConfig, cpu_demo, resolve
+from outpace_jax.trainer import Program, Runner, schedule
+
+
+@dataclasses.dataclass(frozen=True)
+class Args(TrainConfig):
+    """OUTPACE training run (every TrainConfig field is a flag)."""
+
+    demo: bool = False  # the short CPU demo of `make train` (small nets, 40k env steps)
+    resume: str | None = None  # run directory to continue from its latest checkpoint
+
+
+def config_of(args: Args) -> TrainConfig:
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
+    config = TrainConfig(**fields)
+    return resolve(cpu_demo(config) if args.demo else config)
+
+
+def default_run_dir(config: TrainConfig) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return os.path.join("runs", f"{config.env}-{config.preset}-s{config.seed}-{stamp}")
+
+
+def scalars(metrics: dict) -> dict:
+    return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
+
+
+class Logger:
+    """JSONL (everything), CSV (scalars) and TensorBoard event files in the run directory."""
+
+    def __init__(self, run_dir: str, resume: bool):
+        from tensorboardX import SummaryWriter
+
+        mode = "a" if resume else "w"
+        self.jsonl = open(os.path.join(run_dir, "metrics.jsonl"), mode)
+        self.csv_path = os.path.join(run_dir, "metrics.csv")
+        self.csv_keys: list[str] | None = None
+        if resume and os.path.exists(self.csv_path):
+            with open(self.csv_path) as f:
+                self.csv_keys = f.readline().strip().split(",")
+        self.csv = open(self.csv_path, mode)
+        self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
+
+    def write(self, record: dict) -> None:
+        self.jsonl.write(json.dumps(record) + "\n")
+        self.jsonl.flush()
+        flat = {k: v for k, v in record.items() if isinstance(v, int | float)}
+        if self.csv_keys is None:
+            self.csv_keys = sorted(flat)
+            self.csv.write(",".join(self.csv_keys) + "\n")
+        self.csv.write(",".join(str(flat.get(k, "")) for k in self.csv_keys) + "\n")
+        self.csv.flush()
+        for k, v in flat.items():
+            if k != "env_steps":
+                self.tb.add_scalar(k, v, record["env_steps"])
+
+    def close(self) -> None:
+        self.jsonl.close()
+        self.csv.close()
+        self.tb.close()
+
+
+def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
+          progress: bool = True) -> dict:
+    """Run `config` to its budget; returns the last metrics. Writes everything to run_dir."""
+    config = resolve(config)
+    run_dir = run_dir or config.run_dir or default_run_dir(config)
+    os.makedirs(run_dir, exist_ok=True)
+    program = Program(config)
+    runner = Runner(program)
+    t0 = time.time()
+    state = runner.init(jax.random.PRNGKey(config.seed), program.default_hparams())
+    start_round = 0
+    if resume:
+        state, meta = checkpoint.restore(run_dir, state)
+        start_round = meta["round"]
+    else:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump(dataclasses.asdict(config), f, indent=1)
+    per_round = config.num_envs * program.T
+    n_rounds = -(-config.total_env_steps // per_round)
+    log = Logger(run_dir, resume)
+    bar = tqdm(total=n_rounds * per_round, initial=start_round * per_round, unit="step",
+               disable=not progress, dynamic_ncols=True)
+    last: dict = {}
+    last_ckpt = start_round * per_round
+    eval_success = float("nan")
+    for r in range(start_round, n_rounds):
+        state, metrics = runner.train_round(state, schedule(config, r))
+        steps = (r + 1) * per_round
+        record = {"round": r, "env_steps": steps, "wall_s": time.time() - t0,
+                  **scalars(metrics), "goals": np.asarray(state.goals).round(3).tolist()}
+        log.write(record)
+        last = record
+        eval_success = record.get("eval/success_rate", eval_success)
+        bar.update(per_round)
+        bar.set_postfix(success=f"{eval_success:.2f}",
+                        curr=f"{record['train/curriculum_success']:.2f}",
+                        sps=f"{steps / max(record['wall_s'], 1e-9):.0f}")
+        if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1:
+            checkpoint.save(run_dir, steps, state, {"round": r + 1, "config": config})
+            last_ckpt = steps
+    bar.close()
+    final = {**last, **scalars(runner.evaluate(state)), "run_dir": run_dir}
+    log.write({k: v for k, v in final.items() if k != "run_dir"} | {"final": True})
+    log.close()
+    from experiments import plot
+
+    plot.draw_all(run_dir, program, state)
+    return final
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    config = config_of(args)
+    out = train(config, run_dir=args.resume or args.run_dir, resume=args.resume is not None)
+    print(f"result: env={config.env} env_steps={out['env_steps']} "
+          f"eval/success_rate={out['eval/success_rate']:.2f} wall_s={out['wall_s']:.0f} "
+          f"(logs, checkpoints and plots in {out['run_dir']})")
+
+
+if __name__ == "__main__":
+    main()

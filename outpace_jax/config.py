@@ -1,0 +1,223 @@
+"""Run configuration: per-env constants (SPEC §1–2), presets, and the split between static
+structure (`TrainConfig`, a frozen dataclass) and sweepable hyperparameters (`HParams`, a pytree).
+
+`preset="paper"` (default) follows the paper's text; `preset="official"` switches every field
+where the reference code differs (SPEC lists them) to the code's choice.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax.numpy as jnp
+from flax import struct
+
+PRESETS = ("paper", "official")
+COSTS = ("outpace", "only_cnml", "only_f")
+REWARDS = ("potential", "sparse")
+MATCHERS = ("auction", "sinkhorn", "hungarian", "scipy")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConstants:
+    """What the reference tunes per env (SPEC §1 table and §2)."""
+
+    seed_steps: int
+    bf_capacity: int  # B_f size in transitions
+    lam: float  # Lipschitz penalty λ
+    adam_eps: float  # SAC Adam ε
+    L: float  # temporal-distance weight of the cost (paper table)
+    max_dis: float  # largest start-to-goal distance (official cost scaling)
+    pos_center: tuple[float, ...]  # input scaling (v − center) / width of goal-space coordinates
+    pos_width: tuple[float, ...]
+    pos_obs_index: tuple[int, ...]  # where the agent's position sits in the raw obs
+    candidate_stride: int
+    moved_threshold: float
+    goal_noise: float  # curriculum goal = pool entry + N(0, goal_noise²)
+    outcome_noise: float  # G+ = final goal + noise·(N(0,1) official | U(−1,1) paper)
+    explore_radius: float  # post-success goals: ag + U(±explore_radius)
+    f_target_noise: float
+    cnml_input_scale: float
+    cnml_first_step: int
+
+
+_MAZE = dict(
+    seed_steps=2000, lam=25.0, adam_eps=1e-2, L=0.02, pos_obs_index=(0, 1), candidate_stride=4,
+    moved_threshold=0.2, goal_noise=0.5, outcome_noise=0.5, explore_radius=2.5,
+    f_target_noise=0.1, cnml_input_scale=1.0, cnml_first_step=1000,
+)
+_SAWYER = dict(
+    seed_steps=2000, bf_capacity=30_000, lam=25.0, adam_eps=1e-2, pos_center=(0.0, 0.0, 0.0),
+    pos_width=(1.0, 1.0, 1.0), pos_obs_index=(), candidate_stride=4, moved_threshold=0.02,
+    goal_noise=0.05, outcome_noise=0.05, explore_radius=0.1, f_target_noise=0.01,
+    cnml_input_scale=1.0 / 0.05, cnml_first_step=1000,
+)
+ENV_CONSTANTS: dict[str, EnvConstants] = {
+    "PointUMaze": EnvConstants(**_MAZE, bf_capacity=10_000, max_dis=8.1, pos_center=(4.0, 4.0),
+                               pos_width=(6.0, 6.0)),
+    "PointNMaze": EnvConstants(**_MAZE, bf_capacity=10_000, max_dis=18.0, pos_center=(4.0, 8.0),
+                               pos_width=(6.0, 10.0)),
+    "PointSpiralMaze": EnvConstants(**{**_MAZE, "lam": 50.0, "adam_eps": 1e-8},
+                                    bf_capacity=20_000, max_dis=11.5, pos_center=(0.0, 0.0),
+                                    pos_width=(10.0, 10.0)),
+    "AntUMaze": EnvConstants(**{**_MAZE, "seed_steps": 4000, "adam_eps": 1e-8,
+                                "candidate_stride": 6, "cnml_first_step": 2000},
+                             bf_capacity=50_000, max_dis=8.1, pos_center=(4.0, 4.0),
+                             pos_width=(6.0, 6.0)),
+    "SawyerPegPush": EnvConstants(**_SAWYER, L=2.0, max_dis=0.79),
+    "SawyerPegPickPlace": EnvConstants(**_SAWYER, L=0.02, max_dis=0.81),
+}
+
+
+@struct.dataclass
+class HParams:
+    """Numeric hyperparameters a sweep may vary inside one program (all pytree leaves)."""
+
+    sac_lr: jnp.ndarray
+    sac_adam_eps: jnp.ndarray
+    alpha_init: jnp.ndarray
+    tau: jnp.ndarray
+    gamma: jnp.ndarray
+    f_lr: jnp.ndarray
+    lam: jnp.ndarray
+    lipschitz_bound: jnp.ndarray
+    f_target_noise: jnp.ndarray
+    cnml_lr: jnp.ndarray
+    L: jnp.ndarray  # cost weight of the temporal-distance term
+    guidance_c: jnp.ndarray
+    goal_noise: jnp.ndarray
+
+
+SWEEPABLE = tuple(f.name for f in dataclasses.fields(HParams))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything that shapes the program. `None` means "the env's or preset's default"
+    (resolved by `resolve`)."""
+
+    env: str = "PointUMaze"
+    preset: Literal["paper", "official"] = "paper"
+    seed: int = 0
+    total_env_steps: int = 500_000
+    num_envs: int = 20  # E parallel training episodes per round
+    num_goals: int = 20  # K curriculum goals per proposal
+    goal_every_rounds: int = 1  # 20 episodes per proposal with E = 20
+    seed_steps: int | None = None
+    utd: float = 1.0  # SAC updates per env step
+    batch_size: int = 512
+    sac_hidden: tuple[int, ...] = (512, 512, 512)
+    temperature_rule: Literal["sac", "clipped"] | None = None
+    buffer_capacity: int = 3_000_000  # main buffer, transitions
+    post_capacity: int = 300_000  # post-success buffer, transitions
+    bf_capacity: int | None = None
+    future_p: float = 0.8
+    post_frac: float = 0.2
+    f_ensemble: int = 5
+    f_hidden: tuple[int, ...] = (64, 64)
+    f_activation: Literal["relu", "tanh"] | None = None
+    f_every: int = 1000  # env steps between f_φ blocks
+    f_steps: int = 10
+    f_batch: int = 512
+    reward: Literal["potential", "sparse"] = "potential"
+    reward_form: Literal["paper", "official"] | None = None
+    cnml_hidden: tuple[int, ...] = (2048, 2048)
+    cnml_every: int = 3000  # env steps between meta-NML epochs
+    cnml_first_epochs: int = 3
+    cnml_points: int = 512  # points per epoch → 2·points tasks
+    cnml_outer_points: int = 1024  # per class in the outer set
+    cnml_second_order: bool = True
+    num_outcomes: int = 100  # |G+| examples
+    outcome_noise_law: Literal["uniform", "normal"] | None = None
+    pool_trajectories: int = 100
+    candidate_stride: int | None = None
+    cost: Literal["outpace", "only_cnml", "only_f"] = "outpace"
+    cost_form: Literal["paper", "official"] | None = None
+    matcher: Literal["auction", "sinkhorn", "hungarian", "scipy"] = "auction"
+    explore_every: int = 10  # post-success goal switch period
+    explore_candidates: int = 10
+    explore_filter_step: int = 2048
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    # host side
+    log_every_rounds: int = 1
+    checkpoint_every: int = 100_000
+    run_dir: str | None = None
+
+    def __post_init__(self):
+        if self.env not in ENV_CONSTANTS:
+            raise ValueError(f"env={self.env!r} unknown; known: {', '.join(ENV_CONSTANTS)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r}; choose one of {PRESETS}")
+        positive = ("total_env_steps", "num_envs", "num_goals", "goal_every_rounds",
+                    "batch_size", "buffer_capacity", "post_capacity", "f_ensemble", "f_every",
+                    "f_steps", "f_batch", "cnml_every", "cnml_points", "cnml_outer_points",
+                    "num_outcomes", "pool_trajectories", "explore_every",
+                    "explore_candidates", "eval_every", "eval_episodes", "log_every_rounds",
+                    "checkpoint_every")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        for name in ("seed_steps", "bf_capacity", "candidate_stride"):
+            v = getattr(self, name)
+            if v is not None and v < (1 if name == "candidate_stride" else 0):
+                raise ValueError(f"{name}={v} must be non-negative")
+        if self.utd < 0:
+            raise ValueError(f"utd={self.utd} must be >= 0")
+        if not 0.0 <= self.future_p <= 1.0:
+            raise ValueError(f"future_p={self.future_p} must be in [0, 1]")
+        if not 0.0 <= self.post_frac < 1.0:
+            raise ValueError(f"post_frac={self.post_frac} must be in [0, 1)")
+        for name, allowed in (("cost", COSTS), ("reward", REWARDS), ("matcher", MATCHERS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r}; choose one of {allowed}")
+
+    @property
+    def constants(self) -> EnvConstants:
+        return ENV_CONSTANTS[self.env]
+
+    @property
+    def official(self) -> bool:
+        return self.preset == "official"
+
+
+def resolve(config: TrainConfig) -> TrainConfig:
+    """Fill every `None` field from the env constants and the preset."""
+    c = config.constants
+    off = config.official
+    fill = dict(
+        seed_steps=c.seed_steps,
+        bf_capacity=c.bf_capacity,
+        candidate_stride=c.candidate_stride,
+        temperature_rule="clipped" if off else "sac",
+        f_activation="tanh" if off else "relu",
+        reward_form="official" if off else "paper",
+        cost_form="official" if off else "paper",
+        outcome_noise_law="normal" if off else "uniform",
+    )
+    fill = {k: v for k, v in fill.items() if getattr(config, k) is None}
+    return dataclasses.replace(config, **fill)
+
+
+def default_hparams(config: TrainConfig) -> HParams:
+    """The env's and preset's hyperparameters as float32 scalars."""
+    c = config.constants
+    off = config.official
+    vals = dict(
+        sac_lr=1e-4, sac_adam_eps=c.adam_eps, alpha_init=0.3, tau=0.01, gamma=0.99,
+        f_lr=1e-4, lam=c.lam, lipschitz_bound=0.1 if off else 1.0,
+        f_target_noise=c.f_target_noise, cnml_lr=1e-3, L=c.L, guidance_c=4.0,
+        goal_noise=c.goal_noise,
+    )
+    return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+
+
+def cpu_demo(config: TrainConfig) -> TrainConfig:
+    """The short CPU run of `make train`: small nets and budget, same algorithm."""
+    return dataclasses.replace(
+        config, total_env_steps=min(config.total_env_steps, 40_000),
+        sac_hidden=(128, 128), cnml_hidden=(128, 128), batch_size=256, utd=0.25,
+        cnml_points=128, cnml_outer_points=256, eval_every=10_000,
+        buffer_capacity=200_000, post_capacity=50_000,
+    )

@@ -1,0 +1,191 @@
+"""Curriculum pieces of OUTPACE (paper §4.2–4.3, Alg. 1 lines 3 and 8–9) as pure functions:
+the desired-outcome examples G+, the pool of recent trajectories that moved, the candidate
+states taken from it, the cost of paper Eq. 11 (or the reference's), the trajectory-level
+assignment, per-episode goal sampling and the post-success exploration goals.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from outpace_jax import matching
+
+__all__ = [
+    "TrajectoryPool",
+    "candidate_states",
+    "episode_goals",
+    "explore_goals",
+    "outcome_examples",
+    "pool_add",
+    "pool_init",
+    "propose_goals",
+]
+
+
+def outcome_examples(rng: jax.Array, final_goal: jax.Array, n: int, scale: float,
+                     law: str) -> jax.Array:
+    """G+: `n` samples of final_goal [G] + noise; law "uniform" (paper: U(±scale)) or "normal"
+    (reference: N(0, scale²)). Returns [n, G]."""
+    shape = (n, final_goal.shape[-1])
+    if law == "uniform":
+        noise = jax.random.uniform(rng, shape, minval=-scale, maxval=scale)
+    elif law == "normal":
+        noise = scale * jax.random.normal(rng, shape)
+    else:
+        raise ValueError(f"outcome noise law {law!r}; choose 'uniform' or 'normal'")
+    return final_goal[None, :] + noise
+
+
+@struct.dataclass
+class TrajectoryPool:
+    """Ring of the last P achieved-goal trajectories that moved. ag: [P, T+1, G]."""
+
+    ag: jax.Array
+    valid: jax.Array  # [P] bool
+    ptr: jax.Array  # int32 scalar
+
+
+def pool_init(size: int, horizon: int, goal_size: int) -> TrajectoryPool:
+    return TrajectoryPool(
+        ag=jnp.zeros((size, horizon + 1, goal_size), jnp.float32),
+        valid=jnp.zeros((size,), bool),
+        ptr=jnp.zeros((), jnp.int32),
+    )
+
+
+def pool_add(pool: TrajectoryPool, ag: jax.Array, threshold: float) -> TrajectoryPool:
+    """Insert the trajectories ag [E, T+1, G] whose ‖ag_0 − ag_T‖ > threshold (reference
+    candidates: only those that moved), oldest overwritten first."""
+    size = pool.valid.shape[0]
+    moved = jnp.linalg.norm(ag[:, -1] - ag[:, 0], axis=-1) > threshold
+    offset = jnp.cumsum(moved.astype(jnp.int32)) - 1
+    # Several of a batch may wrap onto one slot when E > P: keep only the newest of them.
+    keep = moved & (offset >= jnp.sum(moved) - size)
+    slot = jnp.where(keep, (pool.ptr + offset) % size, size)  # `size` is out of range: dropped
+    return TrajectoryPool(
+        ag=pool.ag.at[slot].set(ag, mode="drop"),
+        valid=pool.valid.at[slot].set(True, mode="drop"),
+        ptr=(pool.ptr + jnp.sum(moved)) % size,
+    )
+
+
+def candidate_indices(horizon: int, stride: int) -> tuple[int, ...]:
+    """Time indices of a trajectory's candidates: its last half every `stride`-th state plus
+    the final state (SPEC §2 Curriculum)."""
+    idx = list(range(horizon // 2, horizon + 1, stride))
+    if idx[-1] != horizon:
+        idx.append(horizon)
+    return tuple(idx)
+
+
+def candidate_states(pool: TrajectoryPool, stride: int) -> jax.Array:
+    """Candidate states [P, S, G] (static S) of every pool trajectory."""
+    horizon = pool.ag.shape[1] - 1
+    return pool.ag[:, jnp.asarray(candidate_indices(horizon, stride))]
+
+
+def cross_entropy(p: jax.Array, y: jax.Array) -> jax.Array:
+    """CE(p; y) = −[y log p + (1 − y) log(1 − p)], p clipped away from 0 and 1."""
+    p = jnp.clip(p, 1e-6, 1.0 - 1e-6)
+    return -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
+
+
+def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.Array,
+               *, cost: str, form: str, f_scale: float) -> jax.Array:
+    """Cost matrix [K, N] of candidates (p_cand [N] = p_CNML(e=1|s), v_cand [N] = temporal
+    distance from the start, −f(ag_0, s)) against goals (p_goals [K] = p_CNML(e=1|g+)).
+
+    paper (Eq. 11):   w = CE(p(s); y = p(g+)) − L·v(s)
+    official:         w = −log p(s) − L·f_scale·v̂(s), v̂ min-max scaled to [−1, 1]
+    cost="only_cnml" drops the v term, cost="only_f" the CNML term (paper §5.2 ablations).
+    """
+    k, n = p_goals.shape[0], p_cand.shape[0]
+    if form == "paper":
+        ce = cross_entropy(p_cand[None, :], p_goals[:, None])
+        v = v_cand
+        weight = L
+    elif form == "official":
+        ce = jnp.broadcast_to(-jnp.log(jnp.clip(p_cand, 1e-6, 1.0))[None, :], (k, n))
+        lo, hi = jnp.min(v_cand), jnp.max(v_cand)
+        v = 2.0 * (v_cand - lo) / jnp.maximum(hi - lo, 1e-8) - 1.0
+        weight = L * f_scale
+    else:
+        raise ValueError(f"cost form {form!r}; choose 'paper' or 'official'")
+    if cost == "only_f":
+        ce = jnp.zeros_like(ce)
+    elif cost == "only_cnml":
+        weight = 0.0 * weight
+    elif cost != "outpace":
+        raise ValueError(f"cost {cost!r}; choose 'outpace', 'only_cnml' or 'only_f'")
+    return ce - weight * v[None, :]
+
+
+def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: str
+                  ) -> tuple[jax.Array, jax.Array]:
+    """Trajectory-level matching (reference graph: each trajectory used at most once).
+
+    cost: [K, P, S] cost of state s of trajectory p for goal k; states: [P, S, G];
+    valid: [P] which pool slots hold a trajectory. Returns (goals [K, G], total cost).
+    When fewer than K trajectories are valid, the surplus goals take the cheapest states of
+    the valid ones (a trajectory may then serve twice).
+    """
+    k = cost.shape[0]
+    big = jnp.asarray(1e6, cost.dtype)
+    cost = jnp.where(valid[None, :, None], cost, big)
+    best_s = jnp.argmin(cost, axis=-1)  # [K, P]
+    traj_cost = jnp.min(cost, axis=-1)  # [K, P]
+    res = matching.assign(traj_cost, method=method)
+    traj = res.cols
+    # Goals matched to empty slots fall back to their cheapest valid trajectory.
+    fallback = jnp.argmin(traj_cost, axis=-1)
+    traj = jnp.where(valid[traj], traj, fallback)
+    s = best_s[jnp.arange(k), traj]
+    return states[traj, s], jnp.sum(traj_cost[jnp.arange(k), traj])
+
+
+def episode_goals(rng: jax.Array, goals: jax.Array, n: int, noise: jax.Array,
+                  low: jax.Array, high: jax.Array, start_ag: jax.Array, radius: float,
+                  tries: int = 10) -> jax.Array:
+    """Per-episode goals [n, G]: a random curriculum goal + N(0, noise²), clipped to the goal
+    bounds, redrawn up to `tries` times while already satisfied at the start start_ag [n, G]."""
+    g = goals.shape[-1]
+
+    def draw(key):
+        k1, k2 = jax.random.split(key)
+        pick = goals[jax.random.randint(k1, (n,), 0, goals.shape[0])]
+        return jnp.clip(pick + noise * jax.random.normal(k2, (n, g)), low, high)
+
+    def body(carry, key):
+        out = carry
+        fresh = draw(key)
+        bad = jnp.linalg.norm(out - start_ag, axis=-1) <= radius
+        return jnp.where(bad[:, None], fresh, out), None
+
+    keys = jax.random.split(rng, tries + 1)
+    out, _ = jax.lax.scan(body, draw(keys[0]), keys[1:])
+    return out
+
+
+def explore_goals(rng: jax.Array, ag: jax.Array, p_fn, radius: float, n_candidates: int,
+                  low: jax.Array, high: jax.Array, use_p: jax.Array) -> jax.Array:
+    """Post-success goals (Alg. 1 line 9) for a batch: ag [E, G] → goals [E, G].
+
+    `n_candidates` points ag + U(±radius) (clipped to bounds); when `use_p`, keep those with
+    p ≥ 0.4 (threshold lowered by 0.02 until one qualifies) and sample with softmax(p/0.1);
+    otherwise uniformly. p_fn: [Q, G] → [Q].
+    """
+    e, g = ag.shape
+    k1, k2 = jax.random.split(rng)
+    cand = ag[:, None, :] + jax.random.uniform(
+        k1, (e, n_candidates, g), minval=-radius, maxval=radius)
+    cand = jnp.clip(cand, low, high)
+    p = p_fn(cand.reshape(e * n_candidates, g)).reshape(e, n_candidates)
+    pmax = jnp.max(p, axis=-1, keepdims=True)
+    lowered = 0.4 - 0.02 * jnp.ceil(jnp.maximum(0.4 - pmax, 0.0) / 0.02 - 1e-6)
+    ok = p >= jnp.minimum(lowered, pmax)
+    logits = jnp.where(ok, p / 0.1, -jnp.inf)
+    logits = jnp.where(use_p, logits, jnp.zeros_like(logits))
+    choice = jax.random.categorical(k2, logits, axis=-1)
+    return cand[jnp.arange(e), choice]

@@ -1,0 +1,442 @@
+"""OUTPACE, paper Algorithm 1, as pure functions of a `TrainState`.
+
+One training iteration is
+
+    propose → collect → sac_updates → potential_block → cnml_epochs
+
+each a pure, jittable function of the state (`Program` holds only static structure). The host
+loop (`experiments/train.py`) decides *how many* updates of each kind a round gets from the
+env-step schedule (SPEC §2: f_φ every 1000 steps, meta-NML every 3000, one SAC update per env
+step × utd); those counts are static Python ints, identical across the members of a sweep, so
+`jax.vmap` of every piece runs a whole sweep as one program per piece.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs_mjx
+from outpace_jax import cnml, curriculum, potential, replay, sac
+from outpace_jax.config import HParams, TrainConfig, default_hparams, resolve
+
+__all__ = ["Program", "Runner", "Schedule", "TrainState", "schedule"]
+
+
+@struct.dataclass
+class TrainState:
+    sac: sac.SACState
+    potential: potential.PotentialState
+    cnml: cnml.CNMLState
+    main: replay.ReplayBuffer
+    post: replay.ReplayBuffer
+    bf: replay.ReplayBuffer
+    pool: curriculum.TrajectoryPool
+    outcomes: jax.Array  # G+ [n_outcomes, G]
+    goals: jax.Array  # current curriculum goals [K, G]
+    hp: HParams
+    rng: jax.Array
+    env_steps: jax.Array  # int32
+    cnml_epochs: jax.Array  # int32, meta-NML epochs done so far
+
+
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """What one round does (static ints)."""
+
+    random_actions: bool
+    propose: bool
+    sac_updates: int
+    f_steps: int
+    cnml_epochs: int
+    evaluate: bool
+
+
+def schedule(config: TrainConfig, round_index: int) -> Schedule:
+    """The reference schedule in env steps, mapped onto rounds of E·T env steps."""
+    env = envs_mjx.make(config.env)
+    per_round = config.num_envs * env.horizon
+    before, after = round_index * per_round, (round_index + 1) * per_round
+    seeding = before < config.seed_steps
+
+    def crossings(every: int, first: int = 0) -> int:
+        # multiples of `every` (offset by `first`) in [before, after)
+        lo = max(before - first, 0)
+        hi = after - first
+        if hi <= 0:
+            return 0
+        return (hi - 1) // every - (lo - 1) // every if lo > 0 else (hi - 1) // every + 1
+
+    cnml_first = config.constants.cnml_first_step
+    n_cnml = crossings(config.cnml_every, cnml_first)
+    if before <= cnml_first < after:
+        n_cnml += config.cnml_first_epochs - 1
+    return Schedule(
+        random_actions=seeding,
+        propose=round_index % config.goal_every_rounds == 0 and round_index > 0,
+        sac_updates=0 if after <= config.seed_steps else int(round(config.utd * per_round)),
+        f_steps=crossings(config.f_every) * config.f_steps,
+        cnml_epochs=n_cnml,
+        evaluate=crossings(config.eval_every) > 0,
+    )
+
+
+class Program:
+    """Static structure of a run: env, network shapes, buffer sizes. Methods are pure."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config = resolve(config)
+        self.env = envs_mjx.make(config.env)
+        self.c = config.constants
+        env = self.env
+        if config.num_goals > config.pool_trajectories:
+            raise ValueError(
+                f"num_goals={config.num_goals} exceeds pool_trajectories="
+                f"{config.pool_trajectories}: cannot match more goals than candidates"
+            )
+        self.T = env.horizon
+        self.G = env.goal_size
+        self.O = env.spec.obs_size
+        self.A = env.action_size
+        # Input scaling of the policy observation [obs, ag, g] (SPEC §2): goal-space
+        # coordinates only; identity elsewhere.
+        offset = np.zeros(env.observation_size, np.float32)
+        width = np.ones(env.observation_size, np.float32)
+        center = np.asarray(self.c.pos_center, np.float32)
+        wide = np.asarray(self.c.pos_width, np.float32)
+        for idx in (list(self.c.pos_obs_index), list(range(self.O, self.O + self.G)),
+                    list(range(self.O + self.G, self.O + 2 * self.G))):
+            if idx:
+                offset[idx], width[idx] = center, wide
+        self._obs_offset, self._obs_width = offset, width
+        self._goal_center, self._goal_width = center, wide
+        self.sac_config = sac.SACConfig(
+            hidden=config.sac_hidden, temperature_rule=config.temperature_rule)
+        self.f_config = potential.PotentialConfig(
+            ensemble=config.f_ensemble, hidden=config.f_hidden,
+            activation=config.f_activation, reward_form=config.reward_form)
+        self.cnml_config = cnml.CNMLConfig(
+            hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
+            second_order=config.cnml_second_order)
+        self.candidate_stride = config.candidate_stride
+        self.f_scale = self.c.max_dis * (1.0 - 0.99)
+
+    # ---- scaling ----------------------------------------------------------------------------
+    def scale_obs(self, obs: jax.Array) -> jax.Array:
+        """Policy observation [..., O+2G] → network input."""
+        return (obs - self._obs_offset) / self._obs_width
+
+    def scale_goal(self, g: jax.Array) -> jax.Array:
+        return (g - self._goal_center) / self._goal_width
+
+    def policy_obs(self, raw: jax.Array, ag: jax.Array, goal: jax.Array) -> jax.Array:
+        return self.scale_obs(jnp.concatenate([raw, ag, goal], axis=-1))
+
+    # ---- init -------------------------------------------------------------------------------
+    def default_hparams(self) -> HParams:
+        return default_hparams(self.config)
+
+    def init(self, rng: jax.Array, hp: HParams) -> TrainState:
+        cfg, env = self.config, self.env
+        ks = jax.random.split(rng, 8)
+        sac_hp = sac.SACHParams(lr=hp.sac_lr, adam_eps=hp.sac_adam_eps, gamma=hp.gamma,
+                                tau=hp.tau, alpha_init=hp.alpha_init)
+        f_hp = potential.PotentialHParams(lr=hp.f_lr, lam=hp.lam, bound=hp.lipschitz_bound,
+                                          target_noise=hp.f_target_noise)
+        T = self.T
+        main_eps = max(cfg.buffer_capacity // T, 1)
+        post_eps = max(cfg.post_capacity // T, 1)
+        bf_eps = max(cfg.bf_capacity // T, 1)
+        buf = functools.partial(replay.init, horizon=T, obs_size=self.O, goal_size=self.G,
+                                action_size=self.A)
+        start = jax.vmap(env.reset)(jax.random.split(ks[4], cfg.num_goals))
+        return TrainState(
+            sac=sac.init(ks[0], self.sac_config, env.observation_size, self.A, sac_hp),
+            potential=potential.init(ks[1], self.f_config, self.G, f_hp),
+            cnml=cnml.init(ks[2], self.cnml_config, self.G, lr=hp.cnml_lr),
+            main=buf(main_eps), post=buf(post_eps), bf=buf(bf_eps),
+            pool=curriculum.pool_init(cfg.pool_trajectories, T, self.G),
+            outcomes=curriculum.outcome_examples(ks[3], env.final_goal, cfg.num_outcomes,
+                                                 self.c.outcome_noise, cfg.outcome_noise_law),
+            goals=start.info["achieved_goal"],
+            hp=hp,
+            rng=ks[5],
+            env_steps=jnp.zeros((), jnp.int32),
+            cnml_epochs=jnp.zeros((), jnp.int32),
+        )
+
+    # ---- meta-NML helpers ---------------------------------------------------------------------
+    def cnml_context(self, state: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Labelled pool for meta-NML: G+ as label 1, buffer achieved goals as label 0,
+        balanced (cnml_outer_points of each). Returns (x [2M, G], y [2M])."""
+        m = self.config.cnml_outer_points
+        k1, k2 = jax.random.split(rng)
+        pos = state.outcomes[jax.random.randint(k1, (m,), 0, state.outcomes.shape[0])]
+        neg = replay.sample_achieved(state.main, k2, m)
+        x = jnp.concatenate([pos, neg], axis=0)
+        y = jnp.concatenate([jnp.ones((m,), jnp.int32), jnp.zeros((m,), jnp.int32)])
+        return x, y
+
+    def p_cnml(self, state: TrainState, queries: jax.Array, rng: jax.Array) -> jax.Array:
+        """p_CNML(e=1 | q) for queries [Q, G] → [Q]."""
+        k1, k2 = jax.random.split(rng)
+        context = self.cnml_context(state, k1)
+        return cnml.predict(state.cnml.params, queries, context, k2, self.cnml_config)
+
+    # ---- curriculum (Alg. 1 line 3) -----------------------------------------------------------
+    def propose(self, state: TrainState) -> tuple[TrainState, dict]:
+        cfg = self.config
+        rng, k1, k2, k3 = jax.random.split(state.rng, 4)
+        states = curriculum.candidate_states(state.pool, self.candidate_stride)  # [P, S, G]
+        P, S, G = states.shape
+        flat = states.reshape(P * S, G)
+        goals_plus = state.outcomes[
+            jax.random.choice(k1, state.outcomes.shape[0], (cfg.num_goals,), replace=False)]
+        p_all = self.p_cnml(state, jnp.concatenate([flat, goals_plus], axis=0), k2)
+        p_cand, p_goals = p_all[: P * S], p_all[P * S:]
+        start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
+        v = -potential.value(state.potential, self.scale_goal(start), self.scale_goal(flat))
+        cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
+                                     form=cfg.cost_form, f_scale=self.f_scale)
+        goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
+                                                state.pool.valid, cfg.matcher)
+        # Until a trajectory has moved there is nothing to propose: keep the old goals.
+        goals = jnp.where(jnp.any(state.pool.valid), goals, state.goals)
+        del k3
+        return state.replace(goals=goals, rng=rng), {"curriculum/cost": total}
+
+    # ---- rollouts (Alg. 1 lines 4–14) ---------------------------------------------------------
+    def collect(self, state: TrainState, random_actions: bool) -> tuple[TrainState, dict]:
+        cfg, env = self.config, self.env
+        E, T = cfg.num_envs, self.T
+        rng, k_reset, k_goal, k_roll = jax.random.split(state.rng, 4)
+        es = jax.vmap(env.reset)(jax.random.split(k_reset, E))
+        ag0 = es.info["achieved_goal"]
+        goals = curriculum.episode_goals(k_goal, state.goals, E, state.hp.goal_noise,
+                                         env.goal_low, env.goal_high, ag0, env.success_radius)
+        es = jax.vmap(env.with_goal)(es, goals)
+        use_p = (state.env_steps >= cfg.explore_filter_step) & (state.cnml_epochs > 0)
+        ctx_key, k_roll = jax.random.split(k_roll)
+        context = self.cnml_context(state, ctx_key)
+
+        def p_fn(q, key):
+            return cnml.predict(state.cnml.params, q, context, key, self.cnml_config)
+
+        def step(carry, key):
+            es, reached, since, first = carry
+            k_act, k_exp, k_p = jax.random.split(key, 3)
+            raw = es.obs[:, : self.O]
+            ag = es.info["achieved_goal"]
+            goal = es.info["goal"]
+            if random_actions:
+                a = jax.random.uniform(k_act, (E, self.A), minval=env.action_low,
+                                       maxval=env.action_high)
+            else:
+                a = sac.act(state.sac.actor_params, self.scale_obs(es.obs), k_act, False)
+            nxt = jax.vmap(env.step)(es, a)
+            succ = nxt.info["success"] > 0
+            first = jnp.where(succ & ~reached & (first < 0), nxt.info["steps"] - 1, first)
+            reached = reached | succ
+            since = since + 1
+            switch = reached & (succ | (since >= cfg.explore_every))
+
+            def new_goals(_):
+                return curriculum.explore_goals(
+                    k_exp, nxt.info["achieved_goal"], lambda q: p_fn(q, k_p),
+                    self.c.explore_radius, cfg.explore_candidates, env.goal_low,
+                    env.goal_high, use_p)
+
+            fresh = jax.lax.cond(jnp.any(switch), new_goals, lambda _: nxt.info["goal"], None)
+            new_goal = jnp.where(switch[:, None], fresh, nxt.info["goal"])
+            nxt = jax.vmap(env.with_goal)(nxt, new_goal)
+            since = jnp.where(switch, 0, since)
+            rec = (raw, ag, goal, a)
+            return (nxt, reached, since, first), rec
+
+        init = (es, jnp.zeros((E,), bool), jnp.zeros((E,), jnp.int32),
+                jnp.full((E,), -1, jnp.int32))
+        (es, reached, _, first), (raw, ag, goal, act) = jax.lax.scan(
+            step, init, jax.random.split(k_roll, T))
+        # [T, E, ...] → [E, T, ...], final state appended to obs and ag.
+        raw = jnp.concatenate([raw, es.obs[None, :, : self.O]], axis=0).swapaxes(0, 1)
+        ag = jnp.concatenate([ag, es.info["achieved_goal"][None]], axis=0).swapaxes(0, 1)
+        goal, act = goal.swapaxes(0, 1), act.swapaxes(0, 1)
+        split = jnp.where(first >= 0, first + 1, T)  # main: [0, split), post: [split, T)
+        zeros = jnp.zeros((E,), jnp.int32)
+        full = jnp.full((E,), T, jnp.int32)
+        state = state.replace(
+            main=replay.add_episodes(state.main, raw, ag, goal, act, zeros, split),
+            post=replay.add_episodes(state.post, raw, ag, goal, act, split, full),
+            bf=replay.add_episodes(state.bf, raw, ag, goal, act, zeros, split),
+            pool=curriculum.pool_add(state.pool, ag, self.c.moved_threshold),
+            env_steps=state.env_steps + E * T,
+            rng=rng,
+        )
+        final = self.env.final_goal
+        metrics = {
+            "train/curriculum_success": jnp.mean(reached.astype(jnp.float32)),
+            "train/goal_to_final": jnp.mean(jnp.linalg.norm(state.goals - final, axis=-1)),
+            "train/final_dist": jnp.mean(jnp.linalg.norm(ag[:, -1] - final, axis=-1)),
+            "train/nan_actions": jnp.sum(es.metrics["nan_actions"]),
+        }
+        return state, metrics
+
+    # ---- learning (Alg. 1 lines 16–21) --------------------------------------------------------
+    def _rewards(self, state: TrainState, s: replay.Sample) -> jax.Array:
+        if self.config.reward == "sparse":
+            return s.success.astype(jnp.float32) - 1.0
+        return potential.reward(state.potential, self.scale_goal(s.next_ag),
+                                self.scale_goal(s.goal))
+
+    def sac_updates(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
+        cfg = self.config
+
+        def body(carry, key):
+            st = carry
+            k1, k2 = jax.random.split(key)
+            s = replay.sample_mixed(st.main, st.post, k1, cfg.batch_size, frac_b=cfg.post_frac,
+                                    future_p=cfg.future_p, success_radius=self.env.success_radius)
+            batch = sac.Transition(
+                obs=self.policy_obs(s.obs, s.ag, s.goal),
+                action=s.action,
+                reward=self._rewards(st, s),
+                next_obs=self.policy_obs(s.next_obs, s.next_ag, s.goal),
+                done=s.success.astype(jnp.float32),
+            )
+            new_sac, m = sac.update(st.sac, batch, k2)
+            return st.replace(sac=new_sac), m
+
+        rng, key = jax.random.split(state.rng)
+        state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, n))
+        return state, {f"sac/{k}": jnp.mean(v) for k, v in metrics.items()}
+
+    def potential_block(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
+        cfg = self.config
+
+        def body(carry, key):
+            st = carry
+            k1, k2 = jax.random.split(key)
+            s = replay.sample(st.bf, k1, cfg.f_batch, future_p=cfg.future_p,
+                              success_radius=self.env.success_radius)
+            batch = potential.Batch(ag=self.scale_goal(s.ag), next_ag=self.scale_goal(s.next_ag),
+                                    goal=self.scale_goal(s.goal))
+            new_f, m = potential.train_step(st.potential, batch, k2)
+            return st.replace(potential=new_f), m
+
+        rng, key, k_stats = jax.random.split(state.rng, 3)
+        state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, n))
+        s = replay.sample(state.bf, k_stats, cfg.f_batch * 4, future_p=cfg.future_p,
+                          success_radius=self.env.success_radius)
+        f = potential.refresh_stats(state.potential, self.scale_goal(s.next_ag),
+                                    self.scale_goal(s.goal))
+        return state.replace(potential=f), {f"f/{k}": jnp.mean(v) for k, v in metrics.items()}
+
+    def cnml_train(self, state: TrainState, epochs: int) -> tuple[TrainState, dict]:
+        def body(carry, key):
+            st = carry
+            k1, k2 = jax.random.split(key)
+            x, y = self.cnml_context(st, k1)
+            new, m = cnml.meta_train_epoch(st.cnml, (x, y), k2, self.config.cnml_points)
+            return st.replace(cnml=new), m
+
+        rng, key = jax.random.split(state.rng)
+        state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, epochs))
+        state = state.replace(cnml_epochs=state.cnml_epochs + epochs)
+        return state, {f"cnml/{k}": jnp.mean(v) for k, v in metrics.items()}
+
+    # ---- evaluation -------------------------------------------------------------------------
+    def evaluate(self, state: TrainState) -> dict:
+        """eval/success_rate over eval_episodes deterministic episodes on the final goal
+        (an episode counts as a success at its first success, as if it ended there)."""
+        env, n = self.env, self.config.eval_episodes
+        keys = jax.random.split(jax.random.fold_in(state.rng, 7), n)
+        es = jax.vmap(env.reset)(keys)
+
+        def step(carry, _):
+            es, hit = carry
+            a = sac.act(state.sac.actor_params, self.scale_obs(es.obs), keys[0], True)
+            es = jax.vmap(env.step)(es, a)
+            return (es, hit | (es.info["success"] > 0)), None
+
+        (es, hit), _ = jax.lax.scan(step, (es, jnp.zeros((n,), bool)), None, length=self.T)
+        final = env.final_goal
+        return {
+            "eval/success_rate": jnp.mean(hit.astype(jnp.float32)),
+            "eval/final_dist": jnp.mean(jnp.linalg.norm(es.info["achieved_goal"] - final,
+                                                        axis=-1)),
+            "eval/goal_to_final": jnp.mean(jnp.linalg.norm(state.goals - final, axis=-1)),
+        }
+
+    # ---- one iteration ----------------------------------------------------------------------
+    def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
+        """Alg. 1, one iteration: propose → collect → SAC → f_φ → meta-NML (and eval)."""
+        metrics = {}
+        if plan.propose:
+            state, m = self.propose(state)
+            metrics.update(m)
+        state, m = self.collect(state, plan.random_actions)
+        metrics.update(m)
+        if plan.sac_updates:
+            state, m = self.sac_updates(state, plan.sac_updates)
+            metrics.update(m)
+        if plan.f_steps:
+            state, m = self.potential_block(state, plan.f_steps)
+            metrics.update(m)
+        if plan.cnml_epochs:
+            state, m = self.cnml_train(state, plan.cnml_epochs)
+            metrics.update(m)
+        if plan.evaluate:
+            metrics.update(self.evaluate(state))
+        return state, metrics
+
+
+class Runner:
+    """The jit boundary: each piece of `Program` jitted once (and `vmap`ped over a leading sweep
+    axis when `batched`), called in `train_round` order. Counts in a `Schedule` are static, so
+    a run compiles one program per piece, whatever the schedule."""
+
+    def __init__(self, program: Program, batched: bool = False):
+        self.program = program
+        wrap = jax.vmap if batched else (lambda f: f)
+        p = program
+        self._propose = jax.jit(wrap(p.propose), donate_argnums=0)
+        self._collect = {
+            flag: jax.jit(wrap(functools.partial(p.collect, random_actions=flag)),
+                          donate_argnums=0)
+            for flag in (False, True)
+        }
+        self._sac = functools.lru_cache(maxsize=None)(
+            lambda n: jax.jit(wrap(functools.partial(p.sac_updates, n=n)), donate_argnums=0))
+        self._f = functools.lru_cache(maxsize=None)(
+            lambda n: jax.jit(wrap(functools.partial(p.potential_block, n=n)), donate_argnums=0))
+        self._cnml = jax.jit(wrap(functools.partial(p.cnml_train, epochs=1)), donate_argnums=0)
+        self._eval = jax.jit(wrap(p.evaluate))
+        self.init = jax.jit(wrap(p.init))
+
+    def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
+        metrics = {}
+        if plan.propose:
+            state, m = self._propose(state)
+            metrics.update(m)
+        state, m = self._collect[plan.random_actions](state)
+        metrics.update(m)
+        if plan.sac_updates:
+            state, m = self._sac(plan.sac_updates)(state)
+            metrics.update(m)
+        if plan.f_steps:
+            state, m = self._f(plan.f_steps)(state)
+            metrics.update(m)
+        for _ in range(plan.cnml_epochs):
+            state, m = self._cnml(state)
+            metrics.update(m)
+        if plan.evaluate:
+            metrics.update(self._eval(state))
+        return state, metrics
+
+    def evaluate(self, state: TrainState) -> dict:
+        return self._eval(state)
