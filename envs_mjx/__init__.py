@@ -6,6 +6,8 @@
 
 from envs_mjx.base import GoalEnv, GoalEnvSpec, State, auto_reset, make, names, register
 
+# isort: split
 # Env modules register themselves on import (add new ones here).
+from envs_mjx import point_maze  # noqa: F401
 
 __all__ = ["GoalEnv", "GoalEnvSpec", "State", "auto_reset", "make", "names", "register"]
