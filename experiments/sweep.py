@@ -1,0 +1,183 @@
+"""Jitted sweeps:  python -m experiments.sweep --env PointNMaze --seeds 8 \\
+    --grid lr=1e-4,3e-4 L=0.02,0.2 [--out runs/sweep] [any TrainConfig flag]
+
+Every (seed × hyperparameter setting) is a member of one program: the trainer's pieces
+`vmap`ped over a leading member axis that is sharded over all visible devices. A grid over
+structural fields (network sizes, env, num_envs …) runs as a sequence of such programs. Writes
+one run directory per member, `summary.csv`/`summary.md` (final success, steps to 0.9,
+wall-clock, failed members) and `curves.png` (mean ± std over seeds per setting).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+from experiments.train import Logger, config_of
+from experiments.train import Args as TrainArgs
+from outpace_jax import checkpoint
+from outpace_jax import sweep as sw
+from outpace_jax.config import TrainConfig
+from outpace_jax.trainer import Program, Runner, schedule
+
+
+@dataclasses.dataclass(frozen=True)
+class Args(TrainArgs):
+    """A sweep: --seeds N --grid name=v1,v2 ... plus any training flag."""
+
+    seeds: int = 4
+    grid: tuple[str, ...] = ()
+    out: str | None = None  # sweep directory (resume: pass the same --out and --resume-sweep)
+    resume_sweep: bool = False
+
+
+def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
+                resume: bool = False, progress: bool = True) -> list[dict]:
+    """One program: all members of `settings × seeds`; returns one summary row per member."""
+    program = Program(config)
+    runner = Runner(program, batched=True)
+    mems = sw.members(seeds, settings, jax.device_count(), first_seed=config.seed)
+    hp = sw.stack_hparams(program.default_hparams(), mems)
+    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    one_hp = jax.tree.map(lambda x: x[0], hp)
+    sw.check_memory(sw.state_bytes(program.init, keys[0], one_hp), len(mems))
+    sharding = sw.member_sharding(len(mems))
+    keys, hp = jax.device_put((keys, hp), sharding)
+    t0 = time.time()
+    state = runner.init(keys, hp)
+    start = 0
+    failed = np.zeros(len(mems), bool)
+    if resume:
+        state, meta = checkpoint.restore(out, state)
+        start, failed = meta["round"], np.asarray(meta["failed"], bool)
+    dirs = [os.path.join(out, m.name) for m in mems]
+    logs = []
+    for m, d in zip(mems, dirs, strict=True):
+        os.makedirs(d, exist_ok=True)
+        if not m.padding:
+            with open(os.path.join(d, "config.json"), "w") as f:
+                json.dump({**dataclasses.asdict(config), "seed": m.seed,
+                           "hparams": dict(m.overrides)}, f, indent=1)
+        logs.append(None if m.padding else Logger(d, resume))
+    per_round = config.num_envs * program.T
+    n_rounds = -(-config.total_env_steps // per_round)
+    bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not progress)
+    success = np.full(len(mems), np.nan)
+    reached = np.full(len(mems), np.nan)  # env steps at first eval success ≥ 0.9
+    last_ckpt = start * per_round
+    for r in range(start, n_rounds):
+        state, metrics = runner.train_round(state, schedule(config, r))
+        host = {k: np.asarray(v) for k, v in metrics.items()}
+        steps = (r + 1) * per_round
+        wall = time.time() - t0
+        goals = np.asarray(state.goals)
+        for i, log in enumerate(logs):
+            row = {k: float(v[i]) for k, v in host.items()}
+            # A member whose numbers went non-finite is marked failed; the others go on.
+            failed[i] |= not all(np.isfinite(v) for v in row.values())
+            if "eval/success_rate" in row:
+                success[i] = row["eval/success_rate"]
+                if np.isnan(reached[i]) and success[i] >= 0.9:
+                    reached[i] = steps
+            if log is not None:
+                log.write({"round": r, "env_steps": steps, "wall_s": wall, **row,
+                           "failed": bool(failed[i]), "goals": goals[i].round(3).tolist()})
+        live = ~failed & ~np.array([m.padding for m in mems])
+        bar.update(1)
+        bar.set_postfix(steps=steps, success=f"{np.nanmean(np.where(live, success, np.nan)):.2f}",
+                        failed=int(failed.sum()))
+        if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1:
+            checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist()})
+            last_ckpt = steps
+    bar.close()
+    final = {k: np.asarray(v) for k, v in runner.evaluate(state).items()}
+    wall = time.time() - t0
+    rows = []
+    for i, (m, log) in enumerate(zip(mems, logs, strict=True)):
+        if log is None:
+            continue
+        log.close()
+        rows.append({"member": m.name, "setting": m.setting, "seed": m.seed,
+                     "final_success": float(final["eval/success_rate"][i]),
+                     "steps_to_0.9": None if np.isnan(reached[i]) else int(reached[i]),
+                     "wall_s": round(wall, 1), "failed": bool(failed[i]), "dir": dirs[i]})
+    return rows
+
+
+def aggregate(out: str, rows: list[dict]) -> None:
+    """summary.csv, summary.md and curves.png (mean ± std over seeds per setting)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.plot import load_records
+
+    keys = ["member", "setting", "seed", "final_success", "steps_to_0.9", "wall_s", "failed"]
+    with open(os.path.join(out, "summary.csv"), "w") as f:
+        f.write(",".join(keys) + "\n")
+        for r in rows:
+            f.write(",".join(str(r[k]) for k in keys) + "\n")
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
+    with open(os.path.join(out, "summary.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for setting in dict.fromkeys(r["setting"] for r in rows):
+        curves = []
+        for r in rows:
+            if r["setting"] != setting or r["failed"]:
+                continue
+            ev = [(x["env_steps"], x["eval/success_rate"]) for x in load_records(r["dir"])
+                  if "eval/success_rate" in x and not x.get("final")]
+            curves.append(np.asarray(ev))
+        if not curves:
+            continue
+        n = min(len(c) for c in curves)
+        stack = np.stack([c[:n] for c in curves])
+        x, mean, std = stack[0, :, 0], stack[:, :, 1].mean(0), stack[:, :, 1].std(0)
+        ax.plot(x, mean, label=f"{setting} (n={len(curves)})")
+        ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+    ax.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.05, 1.05))
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out, "curves.png"), dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    base = config_of(args)
+    out = args.out or os.path.join("runs", f"sweep-{base.env}-{time.strftime('%Y%m%d-%H%M%S')}")
+    programs, settings = sw.split_grid(sw.parse_grid(list(args.grid)))
+    if len(programs) > 1:
+        print(f"{len(programs)} structural settings ({', '.join(map(str, programs))}): they "
+              "change the program's shapes, so they run one after another")
+    rows = []
+    for i, overrides in enumerate(programs):
+        config = dataclasses.replace(base, **overrides)
+        sub = out if len(programs) == 1 else os.path.join(out, f"program{i}")
+        print(f"program {i}: {overrides or 'base config'} × {len(settings)} settings × "
+              f"{args.seeds} seeds on {jax.device_count()} device(s) → {sub}")
+        prog_rows = run_program(config, settings, args.seeds, sub, resume=args.resume_sweep)
+        for r in prog_rows:
+            r["setting"] = "-".join(filter(None, [
+                "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))
+        rows += prog_rows
+    os.makedirs(out, exist_ok=True)
+    aggregate(out, rows)
+    with open(os.path.join(out, "summary.md")) as f:
+        print(f.read())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,160 @@
+"""Sweeps as one program: members (seed × hyperparameter setting) stacked on a leading axis,
+every piece of the trainer `vmap`ped over it, and that axis sharded over the visible devices.
+
+What may vary inside one program: the fields of `HParams` (numeric pytree leaves) and the seed.
+Everything else (network sizes, env, horizons, buffer sizes, schedule) changes the program's
+structure, so a grid over such fields runs as a sequence of programs (`split_grid`).
+Multi-host: call `jax.distributed.initialize()` first; `member_sharding` then spans all hosts'
+devices and the same code runs (each host feeds the same member list).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from outpace_jax.config import SWEEPABLE, HParams, TrainConfig
+
+__all__ = [
+    "ALIASES",
+    "Member",
+    "member_sharding",
+    "parse_grid",
+    "split_grid",
+    "stack_hparams",
+    "state_bytes",
+    "check_memory",
+]
+
+# Short names accepted on the command line.
+ALIASES = {"lr": "sac_lr", "alpha": "alpha_init", "c": "guidance_c", "eps": "sac_adam_eps"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Member:
+    index: int
+    seed: int
+    overrides: tuple[tuple[str, float], ...]  # HParams overrides of this member
+    padding: bool = False  # filler to make the member count divide the device count
+
+    @property
+    def name(self) -> str:
+        tag = "-".join(f"{k}={v:g}" for k, v in self.overrides) or "default"
+        return f"{self.index:03d}_{tag}_s{self.seed}"
+
+    @property
+    def setting(self) -> str:
+        return "-".join(f"{k}={v:g}" for k, v in self.overrides) or "default"
+
+
+def parse_grid(items: list[str]) -> dict[str, list[str]]:
+    """["lr=1e-4,3e-4", "L=0.02"] → {"sac_lr": ["1e-4", "3e-4"], "L": ["0.02"]}."""
+    grid: dict[str, list[str]] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"grid entry {item!r} must look like name=v1,v2")
+        name, values = item.split("=", 1)
+        name = ALIASES.get(name.strip(), name.strip())
+        vals = [v for v in values.split(",") if v]
+        if not vals:
+            raise ValueError(f"grid entry {item!r} has no values")
+        grid[name] = vals
+    return grid
+
+
+def split_grid(grid: dict[str, list[str]]) -> tuple[list[dict], list[dict[str, float]]]:
+    """Split a grid into structural settings (one program each: list of TrainConfig field
+    overrides) and in-program hyperparameter settings (list of HParams overrides)."""
+    config_fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    hp = {k: v for k, v in grid.items() if k in SWEEPABLE}
+    structural = {k: v for k, v in grid.items() if k not in SWEEPABLE}
+    for k in structural:
+        if k not in config_fields:
+            raise ValueError(
+                f"grid field {k!r} is neither a hyperparameter ({', '.join(SWEEPABLE)}) nor a "
+                f"TrainConfig field")
+
+    def cast(field, text):
+        default = field.default
+        if isinstance(default, bool):
+            return text.lower() in ("1", "true", "yes")
+        if isinstance(default, int) and not isinstance(default, bool):
+            return int(text)
+        if isinstance(default, float):
+            return float(text)
+        if isinstance(default, tuple):
+            return tuple(int(x) for x in text.split("x"))
+        return text
+
+    programs = [dict(zip(structural, combo, strict=True))
+                for combo in itertools.product(*structural.values())]
+    programs = [{k: cast(config_fields[k], v) for k, v in p.items()} for p in programs]
+    settings = [dict(zip(hp, (float(x) for x in combo), strict=True))
+                for combo in itertools.product(*hp.values())]
+    return programs, settings
+
+
+def members(seeds: int, settings: list[dict[str, float]], n_devices: int,
+            first_seed: int = 0) -> list[Member]:
+    """Every (setting × seed), padded with copies of the last one to a multiple of n_devices."""
+    out = [Member(i, first_seed + s, tuple(sorted(setting.items())))
+           for i, (setting, s) in enumerate(itertools.product(settings, range(seeds)))]
+    pad = (-len(out)) % n_devices
+    last = out[-1]
+    out += [dataclasses.replace(last, index=len(out) + j, padding=True) for j in range(pad)]
+    return out
+
+
+def stack_hparams(base: HParams, members_: list[Member]) -> HParams:
+    """HParams with a leading [M] axis: each member's overrides on top of `base`."""
+    rows = []
+    for m in members_:
+        vals = {k: np.asarray(v, np.float32) for k, v in dataclasses.asdict(base).items()}
+        for k, v in m.overrides:
+            vals[k] = np.asarray(v, np.float32)
+        rows.append(vals)
+    return HParams(**{k: jnp.asarray(np.stack([r[k] for r in rows])) for k in rows[0]})
+
+
+def member_sharding(n_members: int) -> NamedSharding:
+    """Shard the leading member axis over every device (n_members must divide evenly)."""
+    devices = np.asarray(jax.devices())
+    if n_members % devices.size:
+        raise ValueError(f"{n_members} members do not divide over {devices.size} devices; pad")
+    return NamedSharding(Mesh(devices, ("sweep",)), PartitionSpec("sweep"))
+
+
+def state_bytes(init_fn, rng: jax.Array, hp: HParams) -> int:
+    """Bytes of one member's TrainState, from shapes alone (nothing is allocated)."""
+    shapes = jax.eval_shape(init_fn, rng, hp)
+    return sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(shapes))
+
+
+def device_memory() -> int | None:
+    """Bytes one device can hold, where the backend says (GPU/TPU); None on CPU."""
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("bytes_limit")
+
+
+def check_memory(per_member: int, n_members: int, headroom: float = 0.6) -> None:
+    """Raise before allocation when the members' states would not fit: the states of
+    n_members / n_devices members must stay under `headroom` of one device's memory (the rest
+    is for activations and XLA's temporaries)."""
+    limit = device_memory()
+    if limit is None:
+        import psutil
+
+        limit = psutil.virtual_memory().available
+    per_device = per_member * -(-n_members // jax.device_count())
+    if per_device > headroom * limit:
+        raise MemoryError(
+            f"sweep needs {per_device / 2**30:.2f} GiB of state per device "
+            f"({n_members} members × {per_member / 2**30:.3f} GiB over {jax.device_count()} "
+            f"devices) but only {headroom:.0%} of {limit / 2**30:.1f} GiB is allowed; shrink "
+            f"buffer_capacity or the number of members")
