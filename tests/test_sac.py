@@ -1,0 +1,227 @@
+"""SAC: squashed-Gaussian log-prob, critic targets, vmap == loop, and a tiny task solved."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from outpace_jax import sac
+
+OBS, A = 6, 2
+
+
+def _np_mlp(params, x, act=lambda z: np.maximum(z, 0.0)):
+    layers = params["params"]
+    n = len(layers)
+    for i in range(n):
+        w = np.asarray(layers[f"Dense_{i}"]["kernel"], np.float64)
+        b = np.asarray(layers[f"Dense_{i}"]["bias"], np.float64)
+        x = x @ w + b
+        if i < n - 1:
+            x = act(x)
+    return x
+
+
+def _batch(key, b=16, o=OBS, a=A):
+    k = jax.random.split(key, 5)
+    return sac.Transition(
+        obs=jax.random.normal(k[0], (b, o)),
+        action=jax.random.uniform(k[1], (b, a), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (b,)),
+        next_obs=jax.random.normal(k[3], (b, o)),
+        done=(jax.random.uniform(k[4], (b,)) < 0.3).astype(jnp.float32),
+    )
+
+
+@pytest.fixture(scope="module")
+def small_state():
+    cfg = sac.SACConfig(hidden=(32, 32))
+    return sac.init(jax.random.PRNGKey(0), cfg, OBS, A)
+
+
+def test_log_prob_matches_numerical_change_of_variables(small_state):
+    cfg = small_state.config
+    obs = jax.random.normal(jax.random.PRNGKey(1), (8, OBS))
+    noise = jax.random.normal(jax.random.PRNGKey(2), (8, A))
+    _, logp = sac.sample_action(cfg, small_state.actor_params, obs, noise)
+    mu, log_std = sac._actor_dist(cfg, small_state.actor_params, obs)
+    mu, std = np.asarray(mu, np.float64), np.exp(np.asarray(log_std, np.float64))
+    a = np.tanh(mu + std * np.asarray(noise, np.float64))
+    # density of a = tanh(u) per dim by finite differences of its CDF Φ((atanh(a) − μ)/σ)
+    h = 1e-7 * (1.0 - np.abs(a))
+    cdf = lambda x: norm.cdf((np.arctanh(x) - mu) / std)
+    dens = (cdf(a + h) - cdf(a - h)) / (2.0 * h)
+    ref = np.sum(np.log(dens), axis=-1)
+    np.testing.assert_allclose(np.asarray(logp), ref, rtol=2e-3, atol=2e-3)
+
+
+def test_log_prob_integrates_to_one():
+    # wide σ so the mass is spread over (−1, 1): set the log-std bounds to pin σ = e^{-0.5}
+    cfg = sac.SACConfig(hidden=(8,), log_std_min=-0.5, log_std_max=-0.5 + 1e-6)
+    st = sac.init(jax.random.PRNGKey(3), cfg, 3, 1)
+    obs = jnp.ones((1, 3))
+    mu, log_std = sac._actor_dist(cfg, st.actor_params, obs)
+    a = np.linspace(-1 + 1e-6, 1 - 1e-6, 200001)
+    noise = (np.arctanh(a) - float(mu[0, 0])) / math.exp(float(log_std[0, 0]))
+    _, logp = sac.sample_action(cfg, st.actor_params, jnp.ones((a.size, 3)),
+                                jnp.asarray(noise[:, None], jnp.float32))
+    total = np.trapezoid(np.exp(np.asarray(logp, np.float64)), a)
+    assert abs(total - 1.0) < 2e-3
+
+
+def test_critic_target_matches_hand_computation(small_state):
+    st = small_state.replace(log_alpha=jnp.log(jnp.float32(0.7)))
+    # distinct target params so the test notices online/target mix-ups
+    st = st.replace(target_critic_params=jax.tree.map(lambda p: 0.9 * p + 0.01,
+                                                      st.critic_params))
+    batch = _batch(jax.random.PRNGKey(4))
+    noise = jax.random.normal(jax.random.PRNGKey(5), batch.action.shape)
+    y = np.asarray(sac.critic_target(st, batch, noise), np.float64)
+
+    cfg = st.config
+    x = np.asarray(batch.next_obs, np.float64)
+    out = _np_mlp(st.actor_params, x)
+    mu, raw = out[:, :A], out[:, A:]
+    lo, hi = cfg.log_std_min, cfg.log_std_max
+    log_std = lo + 0.5 * (hi - lo) * (np.tanh(raw) + 1)
+    u = mu + np.exp(log_std) * np.asarray(noise, np.float64)
+    a = np.tanh(u)
+    logp = np.sum(norm.logpdf(u, mu, np.exp(log_std)) - np.log(1 - a**2), axis=-1)
+    xa = np.concatenate([x, a], axis=-1)
+    qs = []
+    for i in range(2):
+        p_i = jax.tree.map(lambda v, i=i: v[i], st.target_critic_params)
+        qs.append(_np_mlp(p_i, xa)[:, 0])
+    v = np.minimum(qs[0], qs[1]) - 0.7 * logp
+    ref = np.asarray(batch.reward) + 0.99 * (1 - np.asarray(batch.done)) * v
+    np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-4)
+
+
+def _assert_trees_close(a, b, rtol=1e-4, atol=1e-5):
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+def test_vmap_over_seeds_and_hparams_equals_loop():
+    cfg = sac.SACConfig(hidden=(16, 16))
+    keys = jax.random.split(jax.random.PRNGKey(6), 4)
+    lrs = jnp.array([1e-4, 3e-4, 1e-3, 3e-3])
+    n_steps = 3
+    batches = [jax.vmap(_batch)(jax.random.split(jax.random.PRNGKey(10 + t), 4))
+               for t in range(n_steps)]
+    ukeys = [jax.random.split(jax.random.PRNGKey(20 + t), 4) for t in range(n_steps)]
+
+    init = lambda k, lr: sac.init(k, cfg, OBS, A, sac.SACHParams(lr=lr))
+    vs = jax.vmap(init)(keys, lrs)
+    vupdate = jax.jit(jax.vmap(sac.update))
+    for t in range(n_steps):
+        vs, vm = vupdate(vs, batches[t], ukeys[t])
+
+    update = jax.jit(sac.update)
+    for i in range(4):
+        s = init(keys[i], lrs[i])
+        for t in range(n_steps):
+            s, m = update(s, jax.tree.map(lambda x, i=i: x[i], batches[t]), ukeys[t][i])
+        _assert_trees_close(jax.tree.map(lambda x, i=i: x[i], vs), s)
+        assert float(vm["critic_loss"][i]) == pytest.approx(float(m["critic_loss"]), rel=1e-4)
+
+
+def test_update_block_equals_repeated_update(small_state):
+    n = 4
+    batches = jax.vmap(_batch)(jax.random.split(jax.random.PRNGKey(7), n))
+    rng = jax.random.PRNGKey(8)
+    sb, mb = jax.jit(sac.update_block)(small_state, batches, rng)
+    s = small_state
+    update = jax.jit(sac.update)
+    for i, k in enumerate(jax.random.split(rng, n)):
+        s, m = update(s, jax.tree.map(lambda x, i=i: x[i], batches), k)
+        # actor/α only on even steps
+        assert float(m["actor_updated"]) == float(i % 2 == 0)
+    _assert_trees_close(sb, s)
+    assert int(sb.step) == n
+
+
+def test_clipped_temperature_rule():
+    cfg = sac.SACConfig(hidden=(16,), temperature_rule="clipped")
+    hp = sac.SACHParams(alpha_step=0.1, alpha_init=0.3)
+    st = sac.init(jax.random.PRNGKey(9), cfg, OBS, A, hp)
+    batch = _batch(jax.random.PRNGKey(10))
+    st2, m = jax.jit(sac.update)(st, batch, jax.random.PRNGKey(11))
+    gap = float(m["entropy"]) - (-A)  # mean(−log π) − H̄
+    want = min(max(0.3 - 0.1 * gap, 1e-3), 0.5)
+    assert float(st2.alpha) == pytest.approx(want, rel=1e-5)
+
+
+def test_bad_batch_raises(small_state):
+    batch = _batch(jax.random.PRNGKey(12), o=OBS + 1)
+    with pytest.raises(ValueError, match="obs"):
+        sac.update(small_state, batch, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="temperature_rule"):
+        sac.SACConfig(temperature_rule="nope")
+
+
+# --------------------------------------------------------------------- tiny goal-reaching task
+# 2-D point, p' = clip(p + 0.25 a, −1, 1); success ‖p' − g‖ ≤ 0.2 ends the episode; reward
+# success − 1. Data is fully off-policy: uniform states and actions, half of the goals placed
+# near p' (hindsight-like) so successes are common.
+STEP, RADIUS, HORIZON = 0.25, 0.2, 15
+
+
+def _point_batch(key, b):
+    k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+    p = jax.random.uniform(k1, (b, 2), minval=-1, maxval=1)
+    a = jax.random.uniform(k2, (b, 2), minval=-1, maxval=1)
+    p2 = jnp.clip(p + STEP * a, -1, 1)
+    g_far = jax.random.uniform(k3, (b, 2), minval=-1, maxval=1)
+    g_near = jnp.clip(p2 + 0.15 * jax.random.normal(k4, (b, 2)), -1, 1)
+    g = jnp.where(jax.random.uniform(k5, (b, 1)) < 0.5, g_near, g_far)
+    succ = (jnp.linalg.norm(p2 - g, axis=-1) <= RADIUS).astype(jnp.float32)
+    return sac.Transition(obs=jnp.concatenate([p, g], -1), action=a, reward=succ - 1.0,
+                          next_obs=jnp.concatenate([p2, g], -1), done=succ)
+
+
+def _eval_success(actor_params, cfg, key, n=512):
+    k1, k2 = jax.random.split(key)
+    p = jax.random.uniform(k1, (n, 2), minval=-1, maxval=1)
+    g = jax.random.uniform(k2, (n, 2), minval=-1, maxval=1)
+
+    def step(carry, _):
+        p, done = carry
+        a = sac.act(actor_params, jnp.concatenate([p, g], -1), key, True, cfg)
+        p = jnp.where(done[:, None], p, jnp.clip(p + STEP * a, -1, 1))
+        done = done | (jnp.linalg.norm(p - g, axis=-1) <= RADIUS)
+        return (p, done), None
+
+    start_done = jnp.linalg.norm(p - g, axis=-1) <= RADIUS
+    (_, done), _ = jax.lax.scan(step, (p, start_done), None, length=HORIZON)
+    return jnp.mean(done.astype(jnp.float32))
+
+
+def test_sac_solves_point_reaching():
+    cfg = sac.SACConfig(hidden=(64, 64))
+    hp = sac.SACHParams(lr=1e-3, alpha_lr=1e-3)
+    n_updates, b = 3000, 256
+
+    @jax.jit
+    def train(key):
+        k0, k1, k2 = jax.random.split(key, 3)
+        st = sac.init(k0, cfg, 4, 2, hp)
+        before = _eval_success(st.actor_params, cfg, k2)
+
+        def body(s, k):
+            kb, ku = jax.random.split(k)
+            s, m = sac.update(s, _point_batch(kb, b), ku)
+            return s, m["critic_loss"]
+
+        st, losses = jax.lax.scan(body, st, jax.random.split(k1, n_updates))
+        return before, _eval_success(st.actor_params, cfg, k2), losses
+
+    before, after, losses = train(jax.random.PRNGKey(0))
+    assert np.all(np.isfinite(np.asarray(losses)))
+    assert float(before) < 0.5, float(before)
+    assert float(after) > 0.9, (float(before), float(after))
