@@ -124,6 +124,7 @@ class TrainConfig:
     reward_form: Literal["paper", "official"] | None = None
     cnml_hidden: tuple[int, ...] = (2048, 2048)
     cnml_every: int = 3000  # env steps between meta-NML epochs
+    cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
     cnml_first_epochs: int = 3
     cnml_points: int = 512  # points per epoch → 2·points tasks
     cnml_outer_points: int = 1024  # per class in the outer set
@@ -159,7 +160,7 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
-        for name in ("seed_steps", "bf_capacity", "candidate_stride"):
+        for name in ("seed_steps", "bf_capacity", "candidate_stride", "cnml_first_step"):
             v = getattr(self, name)
             if v is not None and v < (1 if name == "candidate_stride" else 0):
                 raise ValueError(f"{name}={v} must be non-negative")
@@ -188,6 +189,7 @@ def resolve(config: TrainConfig) -> TrainConfig:
     off = config.official
     fill = dict(
         seed_steps=c.seed_steps,
+        cnml_first_step=c.cnml_first_step,
         bf_capacity=c.bf_capacity,
         candidate_stride=c.candidate_stride,
         temperature_rule="clipped" if off else "sac",

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from outpace_jax import matching
+from outpace_jax import cnml, matching
 
 __all__ = [
     "TrajectoryPool",
@@ -86,12 +86,6 @@ def candidate_states(pool: TrajectoryPool, stride: int) -> jax.Array:
     return pool.ag[:, jnp.asarray(candidate_indices(horizon, stride))]
 
 
-def cross_entropy(p: jax.Array, y: jax.Array) -> jax.Array:
-    """CE(p; y) = −[y log p + (1 − y) log(1 − p)], p clipped away from 0 and 1."""
-    p = jnp.clip(p, 1e-6, 1.0 - 1e-6)
-    return -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
-
-
 def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.Array,
                *, cost: str, form: str, f_scale: float) -> jax.Array:
     """Cost matrix [K, N] of candidates (p_cand [N] = p_CNML(e=1|s), v_cand [N] = temporal
@@ -101,25 +95,22 @@ def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.
     official:         w = −log p(s) − L·f_scale·v̂(s), v̂ min-max scaled to [−1, 1]
     cost="only_cnml" drops the v term, cost="only_f" the CNML term (paper §5.2 ablations).
     """
-    k, n = p_goals.shape[0], p_cand.shape[0]
+    if cost not in ("outpace", "only_cnml", "only_f"):
+        raise ValueError(f"cost {cost!r}; choose 'outpace', 'only_cnml' or 'only_f'")
     if form == "paper":
-        ce = cross_entropy(p_cand[None, :], p_goals[:, None])
-        v = v_cand
-        weight = L
+        v, weight = v_cand, L
+        y = p_goals
     elif form == "official":
-        ce = jnp.broadcast_to(-jnp.log(jnp.clip(p_cand, 1e-6, 1.0))[None, :], (k, n))
         lo, hi = jnp.min(v_cand), jnp.max(v_cand)
         v = 2.0 * (v_cand - lo) / jnp.maximum(hi - lo, 1e-8) - 1.0
         weight = L * f_scale
+        y = jnp.ones_like(p_goals)  # CE with target 1 is −log p(s), whatever the goal
     else:
         raise ValueError(f"cost form {form!r}; choose 'paper' or 'official'")
     if cost == "only_f":
-        ce = jnp.zeros_like(ce)
-    elif cost == "only_cnml":
-        weight = 0.0 * weight
-    elif cost != "outpace":
-        raise ValueError(f"cost {cost!r}; choose 'outpace', 'only_cnml' or 'only_f'")
-    return ce - weight * v[None, :]
+        return jnp.broadcast_to(-weight * v[None, :], (p_goals.shape[0], v.shape[0]))
+    weight = 0.0 * weight if cost == "only_cnml" else weight
+    return cnml.curriculum_cost(p_cand, y, v, weight)
 
 
 def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: str

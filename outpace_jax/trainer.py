@@ -57,22 +57,24 @@ class Schedule:
     evaluate: bool
 
 
+@functools.lru_cache(maxsize=None)
+def horizon(config: TrainConfig) -> int:
+    return envs_mjx.make(config.env).horizon
+
+
 def schedule(config: TrainConfig, round_index: int) -> Schedule:
     """The reference schedule in env steps, mapped onto rounds of E·T env steps."""
-    env = envs_mjx.make(config.env)
-    per_round = config.num_envs * env.horizon
+    config = resolve(config)
+    per_round = config.num_envs * horizon(config)
     before, after = round_index * per_round, (round_index + 1) * per_round
     seeding = before < config.seed_steps
 
     def crossings(every: int, first: int = 0) -> int:
-        # multiples of `every` (offset by `first`) in [before, after)
-        lo = max(before - first, 0)
-        hi = after - first
-        if hi <= 0:
-            return 0
-        return (hi - 1) // every - (lo - 1) // every if lo > 0 else (hi - 1) // every + 1
+        """How many of first, first + every, first + 2·every, … lie in [before, after)."""
+        lo, hi = max(before - first, 0), after - first
+        return max(-(-hi // every) - (-(-lo // every)), 0)
 
-    cnml_first = config.constants.cnml_first_step
+    cnml_first = config.cnml_first_step
     n_cnml = crossings(config.cnml_every, cnml_first)
     if before <= cnml_first < after:
         n_cnml += config.cnml_first_epochs - 1
@@ -122,7 +124,7 @@ class Program:
             activation=config.f_activation, reward_form=config.reward_form)
         self.cnml_config = cnml.CNMLConfig(
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
-            second_order=config.cnml_second_order)
+            second_order=config.cnml_second_order, n_outer=config.cnml_outer_points)
         self.candidate_stride = config.candidate_stride
         self.f_scale = self.c.max_dis * (1.0 - 0.99)
 
@@ -158,7 +160,7 @@ class Program:
         return TrainState(
             sac=sac.init(ks[0], self.sac_config, env.observation_size, self.A, sac_hp),
             potential=potential.init(ks[1], self.f_config, self.G, f_hp),
-            cnml=cnml.init(ks[2], self.cnml_config, self.G, lr=hp.cnml_lr),
+            cnml=cnml.init(ks[2], self.cnml_config, self.G).replace(meta_lr=hp.cnml_lr),
             main=buf(main_eps), post=buf(post_eps), bf=buf(bf_eps),
             pool=curriculum.pool_init(cfg.pool_trajectories, T, self.G),
             outcomes=curriculum.outcome_examples(ks[3], env.final_goal, cfg.num_outcomes,
@@ -171,15 +173,18 @@ class Program:
         )
 
     # ---- meta-NML helpers ---------------------------------------------------------------------
+    def cnml_data(self, state: TrainState, rng: jax.Array) -> cnml.MetaNMLData:
+        """Meta-NML data: G+ as positives, achieved goals of the main buffer as negatives."""
+        neg = replay.sample_achieved(state.main, rng, self.config.cnml_outer_points)
+        return cnml.MetaNMLData(pos=state.outcomes, neg=neg)
+
     def cnml_context(self, state: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Labelled pool for meta-NML: G+ as label 1, buffer achieved goals as label 0,
-        balanced (cnml_outer_points of each). Returns (x [2M, G], y [2M])."""
-        m = self.config.cnml_outer_points
-        k1, k2 = jax.random.split(rng)
-        pos = state.outcomes[jax.random.randint(k1, (m,), 0, state.outcomes.shape[0])]
-        neg = replay.sample_achieved(state.main, k2, m)
-        x = jnp.concatenate([pos, neg], axis=0)
-        y = jnp.concatenate([jnp.ones((m,), jnp.int32), jnp.zeros((m,), jnp.int32)])
+        """Finetune pool for CNML prediction, balanced: G+ (label 1) and as many buffer
+        achieved goals (label 0). Returns (x [2n, G], y [2n])."""
+        n = state.outcomes.shape[0]
+        neg = replay.sample_achieved(state.main, rng, n)
+        x = jnp.concatenate([state.outcomes, neg], axis=0)
+        y = jnp.concatenate([jnp.ones((n,), jnp.int32), jnp.zeros((n,), jnp.int32)])
         return x, y
 
     def p_cnml(self, state: TrainState, queries: jax.Array, rng: jax.Array) -> jax.Array:
@@ -237,7 +242,7 @@ class Program:
                 a = jax.random.uniform(k_act, (E, self.A), minval=env.action_low,
                                        maxval=env.action_high)
             else:
-                a = sac.act(state.sac.actor_params, self.scale_obs(es.obs), k_act, False)
+                a = sac.act(state.sac, self.scale_obs(es.obs), k_act, False)
             nxt = jax.vmap(env.step)(es, a)
             succ = nxt.info["success"] > 0
             first = jnp.where(succ & ~reached & (first < 0), nxt.info["steps"] - 1, first)
@@ -294,25 +299,31 @@ class Program:
                                 self.scale_goal(s.goal))
 
     def sac_updates(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
+        """n SAC updates (rounded up to the actor/target period), each on a fresh mixed
+        main/post-success batch with f_φ-shaped (or sparse) rewards."""
         cfg = self.config
+        period = self.sac_config.period
 
-        def body(carry, key):
-            st = carry
-            k1, k2 = jax.random.split(key)
-            s = replay.sample_mixed(st.main, st.post, k1, cfg.batch_size, frac_b=cfg.post_frac,
+        def batch(st, key):
+            s = replay.sample_mixed(st.main, st.post, key, cfg.batch_size, frac_b=cfg.post_frac,
                                     future_p=cfg.future_p, success_radius=self.env.success_radius)
-            batch = sac.Transition(
+            return sac.Transition(
                 obs=self.policy_obs(s.obs, s.ag, s.goal),
                 action=s.action,
                 reward=self._rewards(st, s),
                 next_obs=self.policy_obs(s.next_obs, s.next_ag, s.goal),
                 done=s.success.astype(jnp.float32),
             )
-            new_sac, m = sac.update(st.sac, batch, k2)
+
+        def body(st, key):
+            k1, k2 = jax.random.split(key)
+            batches = jax.vmap(lambda k: batch(st, k))(jax.random.split(k1, period))
+            new_sac, m = sac.update_block(st.sac, batches, k2)
             return st.replace(sac=new_sac), m
 
         rng, key = jax.random.split(state.rng)
-        state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, n))
+        steps = -(-n // period)
+        state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, steps))
         return state, {f"sac/{k}": jnp.mean(v) for k, v in metrics.items()}
 
     def potential_block(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
@@ -340,14 +351,14 @@ class Program:
         def body(carry, key):
             st = carry
             k1, k2 = jax.random.split(key)
-            x, y = self.cnml_context(st, k1)
-            new, m = cnml.meta_train_epoch(st.cnml, (x, y), k2, self.config.cnml_points)
+            new, m = cnml.meta_train_epoch(st.cnml, self.cnml_data(st, k1), k2,
+                                           self.cnml_config, self.config.cnml_points)
             return st.replace(cnml=new), m
 
         rng, key = jax.random.split(state.rng)
         state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, epochs))
         state = state.replace(cnml_epochs=state.cnml_epochs + epochs)
-        return state, {f"cnml/{k}": jnp.mean(v) for k, v in metrics.items()}
+        return state, jax.tree.map(jnp.mean, metrics)
 
     # ---- evaluation -------------------------------------------------------------------------
     def evaluate(self, state: TrainState) -> dict:
@@ -359,7 +370,7 @@ class Program:
 
         def step(carry, _):
             es, hit = carry
-            a = sac.act(state.sac.actor_params, self.scale_obs(es.obs), keys[0], True)
+            a = sac.act(state.sac, self.scale_obs(es.obs), keys[0], True)
             es = jax.vmap(env.step)(es, a)
             return (es, hit | (es.info["success"] > 0)), None
 

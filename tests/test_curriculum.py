@@ -1,0 +1,115 @@
+"""Curriculum pieces against independent references (numpy loops, scipy's assignment)."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+from outpace_jax import curriculum
+
+
+def test_outcome_examples_laws():
+    g = jnp.array([0.0, 8.0])
+    u = curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4000, 0.5, "uniform")
+    n = curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4000, 0.5, "normal")
+    assert u.shape == n.shape == (4000, 2)
+    assert float(jnp.max(jnp.abs(u - g))) <= 0.5
+    assert abs(float(jnp.std(n - g)) - 0.5) < 0.03
+    with pytest.raises(ValueError, match="laplace"):
+        curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4, 0.5, "laplace")
+
+
+def test_pool_keeps_only_moved_and_newest():
+    pool = curriculum.pool_init(3, 4, 2)
+    rng = np.random.default_rng(0)
+    expected = []  # naive ring of the trajectories that moved
+    for _ in range(4):
+        ag = rng.normal(size=(5, 5, 2)).astype(np.float32)
+        ag[::2, -1] = ag[::2, 0]  # every other trajectory did not move
+        pool = curriculum.pool_add(pool, jnp.asarray(ag), 0.2)
+        for e in range(5):
+            if np.linalg.norm(ag[e, -1] - ag[e, 0]) > 0.2:
+                expected.append(ag[e])
+    assert bool(jnp.all(pool.valid))
+    got = {tuple(np.asarray(t).ravel().round(5)) for t in pool.ag}
+    want = {tuple(t.ravel().round(5)) for t in expected[-3:]}
+    assert got == want
+
+
+def test_candidate_indices():
+    assert curriculum.candidate_indices(100, 4) == tuple(range(50, 101, 4))
+    assert curriculum.candidate_indices(10, 4) == (5, 9, 10)
+
+
+def test_goal_costs_paper_formula():
+    p = jnp.array([0.1, 0.5, 0.9])
+    v = jnp.array([1.0, 2.0, 3.0])
+    pg = jnp.array([0.8, 0.2])
+    c = curriculum.goal_costs(p, v, pg, jnp.float32(0.5), cost="outpace", form="paper",
+                              f_scale=1.0)
+    ref = np.array([[-(y * np.log(q) + (1 - y) * np.log(1 - q)) - 0.5 * vv
+                     for q, vv in zip(np.asarray(p), np.asarray(v), strict=True)]
+                    for y in np.asarray(pg)])
+    np.testing.assert_allclose(np.asarray(c), ref, rtol=1e-5)
+    only_f = curriculum.goal_costs(p, v, pg, jnp.float32(0.5), cost="only_f", form="paper",
+                                   f_scale=1.0)
+    np.testing.assert_allclose(np.asarray(only_f), np.broadcast_to(-0.5 * np.asarray(v), (2, 3)))
+    off = curriculum.goal_costs(p, v, pg, jnp.float32(0.5), cost="outpace", form="official",
+                                f_scale=2.0)
+    # official: −log p − L·f_scale·v̂ with v̂ = min-max to [−1, 1]; no dependence on the goal
+    ref_off = -np.log(np.asarray(p)) - 1.0 * np.array([-1.0, 0.0, 1.0])
+    np.testing.assert_allclose(np.asarray(off), np.broadcast_to(ref_off, (2, 3)), rtol=1e-5)
+
+
+def test_propose_goals_matches_bruteforce():
+    rng = np.random.default_rng(1)
+    K, P, S = 3, 5, 4
+    cost = rng.normal(size=(K, P, S)).astype(np.float32)
+    states = rng.normal(size=(P, S, 2)).astype(np.float32)
+    valid = np.array([True, True, False, True, True])
+    goals, total = curriculum.propose_goals(jnp.asarray(cost), jnp.asarray(states),
+                                            jnp.asarray(valid), "hungarian")
+    best = None
+    for perm in itertools.permutations(np.flatnonzero(valid), K):
+        t = sum(cost[k, p].min() for k, p in enumerate(perm))
+        if best is None or t < best[0]:
+            best = (t, perm)
+    np.testing.assert_allclose(float(total), best[0], rtol=1e-5)
+    want = np.stack([states[p, cost[k, p].argmin()] for k, p in enumerate(best[1])])
+    np.testing.assert_allclose(np.asarray(goals), want)
+    # scipy on the trajectory-level matrix agrees
+    traj = np.where(valid[None], cost.min(-1), 1e6)
+    r, c = linear_sum_assignment(traj)
+    np.testing.assert_allclose(traj[r, c].sum(), best[0], rtol=1e-5)
+
+
+def test_episode_goals_redraws_satisfied_and_clips():
+    goals = jnp.zeros((1, 2))
+    low, high = jnp.array([-2.0, -2.0]), jnp.array([10.0, 10.0])
+    start = jnp.zeros((256, 2))
+    g = curriculum.episode_goals(jax.random.PRNGKey(3), goals, 256, jnp.float32(0.5), low, high,
+                                 start, 0.5, tries=10)
+    # P(|N(0, .5²)|² ≤ .25) = 1 − e^{−1/2} ≈ 0.39 per draw: after 11 draws ≈ 3e-5 remain
+    assert float(jnp.mean(jnp.linalg.norm(g, axis=-1) <= 0.5)) < 0.01
+    assert bool(jnp.all((g >= low) & (g <= high)))
+
+
+def test_explore_goals_threshold_and_softmax():
+    ag = jnp.zeros((2000, 1))
+    low, high = jnp.array([-10.0]), jnp.array([10.0])
+
+    def p_fn(q):  # p rises with x: candidates with x ≥ 1 reach 0.4 and must be chosen
+        return jnp.clip(q[:, 0] / 2.5, 0.0, 1.0)
+
+    g = curriculum.explore_goals(jax.random.PRNGKey(0), ag, p_fn, 2.5, 10, low, high,
+                                 jnp.asarray(True))
+    p = np.asarray(p_fn(g))
+    # a row has no candidate ≥ 0.4 with probability 0.7^10 ≈ 0.03; there the threshold drops
+    assert np.mean(p >= 0.4) > 0.93
+    g_uniform = curriculum.explore_goals(jax.random.PRNGKey(0), ag, p_fn, 2.5, 10, low, high,
+                                         jnp.asarray(False))
+    assert abs(float(jnp.mean(g_uniform))) < 0.15
+    assert bool(jnp.all(jnp.abs(g_uniform) <= 2.5))

@@ -1,0 +1,117 @@
+"""The trainer: schedule arithmetic, config validation, one full jitted round with tiny sizes,
+and a checkpoint/resume round trip that must continue bit-identically."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from outpace_jax import checkpoint
+from outpace_jax.config import TrainConfig, resolve
+from outpace_jax.trainer import Program, Runner, schedule
+
+TINY = TrainConfig(
+    env="PointUMaze", num_envs=4, num_goals=4, pool_trajectories=8, seed_steps=400,
+    utd=0.04, batch_size=32, sac_hidden=(32, 32), buffer_capacity=4000, post_capacity=2000,
+    bf_capacity=2000, f_hidden=(16,), f_ensemble=2, f_batch=32, f_every=400, f_steps=2,
+    cnml_hidden=(32,), cnml_points=16, cnml_outer_points=32, cnml_every=800,
+    cnml_first_step=400, cnml_first_epochs=1, num_outcomes=16, eval_episodes=2,
+    eval_every=800, total_env_steps=1200, explore_filter_step=400,
+)
+
+
+def naive_counts(config, n_rounds):
+    """Per-step loop over the reference schedule."""
+    c = resolve(config)
+    per = c.num_envs * 100
+    out = []
+    for r in range(n_rounds):
+        steps = range(r * per, (r + 1) * per)
+        f = sum(1 for t in steps if t % c.f_every == 0) * c.f_steps
+        cn = sum(1 for t in steps if t >= c.cnml_first_step
+                 and (t - c.cnml_first_step) % c.cnml_every == 0)
+        cn += (c.cnml_first_epochs - 1) if c.cnml_first_step in steps else 0
+        ev = any(t % c.eval_every == 0 for t in steps)
+        out.append((f, cn, ev))
+    return out
+
+
+@pytest.mark.parametrize("num_envs", [20, 7])
+def test_schedule_matches_per_step_loop(num_envs):
+    config = TrainConfig(num_envs=num_envs)
+    want = naive_counts(config, 40)
+    got = [(s.f_steps, s.cnml_epochs, s.evaluate) for s in
+           (schedule(config, r) for r in range(40))]
+    assert got == want
+    first = schedule(config, 0)
+    assert first.random_actions and first.sac_updates == 0 and not first.propose
+    later = schedule(config, 5)
+    assert not later.random_actions and later.sac_updates == num_envs * 100
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("env", "PointZMaze", "PointZMaze"),
+    ("num_envs", -1, "num_envs"),
+    ("batch_size", 0, "batch_size"),
+    ("future_p", 1.5, "future_p"),
+    ("matcher", "greedy", "matcher"),
+])
+def test_bad_config_names_the_field(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(TrainConfig(), **{field: value})
+
+
+def test_more_goals_than_pool_raises():
+    with pytest.raises(ValueError, match="num_goals=30.*pool_trajectories=8"):
+        Program(dataclasses.replace(TINY, num_goals=30))
+
+
+@pytest.fixture(scope="module")
+def runner():
+    return Runner(Program(TINY))
+
+
+def run_rounds(runner, state, rounds):
+    out = []
+    for r in rounds:
+        state, m = runner.train_round(state, schedule(TINY, r))
+        out.append({k: np.asarray(v) for k, v in m.items()})
+    return state, out
+
+
+def test_rounds_run_and_resume_bit_identical(runner, tmp_path):
+    prog = runner.program
+    state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
+    state, ms = run_rounds(runner, state, [0, 1])
+    # round 0: random actions, f_φ and the first meta-NML epoch; round 1: SAC updates too
+    assert "sac/critic_loss" in ms[1] and "cnml/meta_loss" in ms[0]
+    assert "eval/success_rate" in ms[0] and "curriculum/cost" in ms[1]
+    for m in ms:
+        for k, v in m.items():
+            assert np.all(np.isfinite(v)), k
+    assert int(state.env_steps) == 800
+    assert int(state.pool.valid.sum()) > 0  # random actions move the point
+    checkpoint.save(str(tmp_path), 800, state, {"round": 2})
+    _, cont = run_rounds(runner, state, [2])
+    fresh = runner.init(jax.random.PRNGKey(1), prog.default_hparams())
+    restored, meta = checkpoint.restore(str(tmp_path), fresh)
+    assert meta["round"] == 2
+    _, again = run_rounds(runner, restored, [2])
+    assert cont[0].keys() == again[0].keys()
+    for k in cont[0]:
+        np.testing.assert_array_equal(cont[0][k], again[0][k], err_msg=k)
+
+
+def test_corrupt_checkpoint_raises(runner, tmp_path):
+    state = runner.init(jax.random.PRNGKey(0), runner.program.default_hparams())
+    path = checkpoint.save(str(tmp_path), 5, state, {"round": 1})
+    import pathlib
+
+    for f in pathlib.Path(path).rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "manifest" not in f.name:
+            f.write_bytes(b"garbage")
+    with pytest.raises(checkpoint.CheckpointError, match=str(5)):
+        checkpoint.restore(str(tmp_path), state)
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.restore(str(tmp_path / "nothing"), state)
