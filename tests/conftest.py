@@ -2,7 +2,9 @@
 
 - float32 only (x64 off) so tests see the precision users get;
 - rank promotion raises, so silent broadcasting bugs fail loudly;
-- JAX's persistent compilation cache under build/, so reruns skip compiles.
+- JAX's persistent compilation cache under build/, so reruns skip compiles;
+- four host CPU devices, so sharded sweeps are tested in-process (unsharded code runs on the
+  first device as usual).
 """
 
 import os
@@ -13,6 +15,11 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR",
     os.path.join(os.path.dirname(os.path.dirname(__file__)), "build", "jax_cache"),
 )
+
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    ).strip()
 
 import jax  # noqa: E402
 
