@@ -284,21 +284,22 @@ def _train_on_tasks(state: CNMLState, data: MetaNMLData, task_x: jnp.ndarray,
     loss, grads = jax.value_and_grad(meta_loss)(state.params)
     updates, opt_state = _adam().update(grads, state.opt_state, state.params)
     params = jax.tree.map(lambda p, u: p - state.meta_lr * u, state.params, updates)
-    gnorm = optax.global_norm(grads)
+    gnorm = optax.tree.norm(grads)
     new = state.replace(params=params, opt_state=opt_state, step=state.step + 1)
     return new, {"cnml/meta_loss": loss, "cnml/grad_norm": gnorm}
 
 
-def _check_data(state: CNMLState, data: MetaNMLData) -> None:
+def _check_data(state: CNMLState, data: MetaNMLData) -> MetaNMLData:
     _check_dim(state.params, data.pos, "data.pos")
     _check_dim(state.params, data.neg, "data.neg")
+    return MetaNMLData(jnp.asarray(data.pos, jnp.float32), jnp.asarray(data.neg, jnp.float32))
 
 
 def meta_train_step(state: CNMLState, data: MetaNMLData, rng: jax.Array,
                     config: CNMLConfig = CNMLConfig()) -> tuple[CNMLState, dict]:
     """One meta-step on ``tasks_per_step`` random tasks (balanced query class, label 0/1 each
     with probability 1/2). data: pos [P, D], neg [N, D]. Returns (state, metrics)."""
-    _check_data(state, data)
+    data = _check_data(state, data)
     k_task, k_lab, k_rest = jax.random.split(rng, 3)
     qx, _ = _sample_balanced(k_task, data, config.tasks_per_step, config.input_scale)
     qy = jax.random.bernoulli(k_lab, 0.5, (config.tasks_per_step,)).astype(jnp.int32)
@@ -313,7 +314,7 @@ def meta_train_epoch(state: CNMLState, data: MetaNMLData, rng: jax.Array,
 
     ``2·n_points`` must be a multiple of ``tasks_per_step``. Metrics are epoch means.
     """
-    _check_data(state, data)
+    data = _check_data(state, data)
     t = config.tasks_per_step
     if n_points < 2 or (2 * n_points) % t:
         raise ValueError(f"2*n_points must be a positive multiple of tasks_per_step={t}, "
@@ -527,11 +528,11 @@ def predict(params: Params, queries: jnp.ndarray, context: Sequence[jnp.ndarray]
         context_idx = jnp.broadcast_to(context_idx[None, :], (nq, context_idx.shape[0]))
     if context_idx.ndim != 2 or context_idx.shape[0] != nq:
         raise ValueError(f"context_idx must be [K] or [{nq}, K], got {context_idx.shape}")
-    context_idx = context_idx.astype(jnp.int32)
+    context_idx = jnp.asarray(context_idx, jnp.int32)
     s = config.input_scale
-    q = queries.astype(jnp.float32) * s
-    cx = cx.astype(jnp.float32) * s
-    cy = cy.astype(jnp.int32)
+    q = jnp.asarray(queries, jnp.float32) * s
+    cx = jnp.asarray(cx, jnp.float32) * s
+    cy = jnp.asarray(cy, jnp.int32)
     impl, pool = resolve_impl(config)
     if impl == "naive":
         return _predict_naive(params, q, cx, cy, context_idx, config)
