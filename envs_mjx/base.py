@@ -3,7 +3,7 @@
 A `GoalEnv` is a brax `Env` (so brax wrappers accept it) whose `State.info` carries
 `achieved_goal`, `goal`, `success` and `steps`. Subclasses implement only the physics:
 
-    _reset_physics(rng)            -> (pipeline_state, raw_obs [obs_size], achieved_goal [goal_size])
+    _reset_physics(rng) -> (pipeline_state, raw_obs [obs_size], achieved_goal [goal_size])
     _step_physics(pipeline_state, action) -> (pipeline_state, raw_obs, achieved_goal)
 
 and everything goal-related (goal injection, success, sparse reward, time limit, action
@@ -43,12 +43,20 @@ class GoalEnvSpec:
     def __post_init__(self):
         for field in ("final_goal", "goal_low", "goal_high"):
             if len(getattr(self, field)) != self.goal_size:
-                raise ValueError(f"{self.name}: {field} must have goal_size={self.goal_size} entries")
+                raise ValueError(
+                    f"{self.name}: {field} must have goal_size={self.goal_size} entries"
+                )
         for field in ("action_low", "action_high"):
             if len(getattr(self, field)) != self.action_size:
                 raise ValueError(
                     f"{self.name}: {field} must have action_size={self.action_size} entries"
                 )
+
+
+def _physics_context():
+    """MJX itself relies on implicit rank promotion (e.g. `ximat * inert` in smooth.com_pos), so
+    the physics is traced with promotion allowed even where the caller (tests) sets "raise"."""
+    return jax.numpy_rank_promotion("allow")
 
 
 class GoalEnv(Env, abc.ABC):
@@ -61,7 +69,9 @@ class GoalEnv(Env, abc.ABC):
     def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array, jax.Array]: ...
 
     @abc.abstractmethod
-    def _step_physics(self, pipeline_state: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array]: ...
+    def _step_physics(
+        self, pipeline_state: Any, action: jax.Array
+    ) -> tuple[Any, jax.Array, jax.Array]: ...
 
     # ---- brax Env contract ------------------------------------------------------------------
     @property
@@ -84,7 +94,8 @@ class GoalEnv(Env, abc.ABC):
     def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
         """Fresh random start with `goal` [goal_size]."""
         goal = self._check_goal(goal)
-        pipeline_state, raw_obs, ag = self._reset_physics(rng)
+        with _physics_context():
+            pipeline_state, raw_obs, ag = self._reset_physics(rng)
         success = self.is_success(ag, goal)
         zero = jnp.zeros((), jnp.float32)
         return State(
@@ -113,7 +124,8 @@ class GoalEnv(Env, abc.ABC):
         bad = jnp.any(jnp.isnan(action))
         action = jnp.where(jnp.isnan(action), 0.0, action)
         action = jnp.clip(action, self.action_low, self.action_high)
-        pipeline_state, raw_obs, ag = self._step_physics(state.pipeline_state, action)
+        with _physics_context():
+            pipeline_state, raw_obs, ag = self._step_physics(state.pipeline_state, action)
         goal = state.info["goal"]
         success = self.is_success(ag, goal).astype(jnp.float32)
         steps = state.info["steps"] + 1
@@ -184,7 +196,8 @@ class GoalEnv(Env, abc.ABC):
         goal = jnp.asarray(goal, jnp.float32)
         if goal.shape[-1:] != (self.spec.goal_size,):
             raise ValueError(
-                f"{self.spec.name}: goal shape {goal.shape} must end in goal_size={self.spec.goal_size}"
+                f"{self.spec.name}: goal shape {goal.shape} must end in "
+                f"goal_size={self.spec.goal_size}"
             )
         return goal
 

@@ -154,12 +154,13 @@ class MazeLayout:
         if xy.shape[-1:] != (2,):
             raise ValueError(f"is_free: xy shape {xy.shape} must end in 2")
         x, y = xy[..., 0, None], xy[..., 1, None]  # [..., 1]
-        walls = jnp.asarray(self.wall_cells)  # [W, 4]
+        cells = self.wall_cells
+        walls = jnp.asarray(cells).reshape((1,) * (xy.ndim - 1) + cells.shape)  # [..., W, 4]
         inside_wall = (
-            (x > walls[:, 0] - margin)
-            & (x < walls[:, 2] + margin)
-            & (y > walls[:, 1] - margin)
-            & (y < walls[:, 3] + margin)
+            (x > walls[..., 0] - margin)
+            & (x < walls[..., 2] + margin)
+            & (y > walls[..., 1] - margin)
+            & (y < walls[..., 3] + margin)
         )
         ex0, ey0, ex1, ey1 = self.extent
         in_grid = (

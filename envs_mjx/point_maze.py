@@ -258,10 +258,10 @@ class PointMazeEnv(base.GoalEnv):
         wall side (< 0) within the line's extent; the agent never sits on a wall side, so this
         equals the reference's undirected segment test, and a point lying exactly on a line can
         still move away from it."""
-        s_a = jnp.sum((a - self._line_centre) * self._line_normal, axis=-1)  # [L]
-        s_b = jnp.sum((b - self._line_centre) * self._line_normal, axis=-1)
+        s_a = jnp.sum((a[None] - self._line_centre) * self._line_normal, axis=-1)  # [L]
+        s_b = jnp.sum((b[None] - self._line_centre) * self._line_normal, axis=-1)
         t = s_a / jnp.where(s_a - s_b > 0, s_a - s_b, 1.0)
-        p = a + t[:, None] * (b - a)  # [L, 2]
+        p = a[None] + t[:, None] * (b - a)[None]  # [L, 2]
         along = jnp.abs(jnp.sum((p - self._line_centre) * self._line_tangent, axis=-1))
         hit = (s_a >= 0) & (s_b < 0) & (along <= self._line_half)
         t = jnp.where(hit, t, jnp.inf)

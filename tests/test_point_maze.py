@@ -1,0 +1,528 @@
+"""Point mazes (envs_mjx.point_maze, envs_mjx.maze_layout) against SPEC §1.1.
+
+One jitted, vmapped rollout per maze (`_Rollouts`) is compiled once and reused by every test
+that steps the physics; per env and row it either follows scripted corridor waypoints or plays
+open-loop actions, so one program covers success, wall, determinism and NaN checks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs_mjx
+from envs_mjx.maze_layout import LAYOUTS, MazeLayout
+from envs_mjx.point_maze import MAZES, REFERENCE_PHYSICS
+
+NAMES = ("PointUMaze", "PointNMaze", "PointSpiralMaze")
+E = 256  # envs per rollout; half scripted, half open-loop
+
+# ---- SPEC §1.1 free space, written out independently of the layout strings -----------------
+_SPEC_FREE = {
+    "PointUMaze": ((-2, -2, 10, 10), [(-2, 2, 6, 6)]),
+    "PointNMaze": ((-2, -2, 10, 18), [(-2, 2, 6, 6), (2, 10, 10, 14)]),
+    "PointSpiralMaze": (
+        (-10, -10, 10, 10),
+        [(-6, -6, 10, -2), (-6, -6, -2, 6), (-6, 2, 6, 6)],
+    ),
+}
+
+# Corridor centre-line waypoints to the final goal (SPEC §1.1 path descriptions).
+_WAYPOINTS = {
+    "PointUMaze": [(8, 0), (8, 8), (0, 8)],
+    "PointNMaze": [(8, 0), (8, 8), (0, 8), (0, 16), (8, 16)],
+    "PointSpiralMaze": [(8, 0), (8, 8), (-8, 8), (-8, -8), (8, -8)],
+}
+_K = max(len(w) for w in _WAYPOINTS.values())
+
+
+def spec_free(name: str, xy: np.ndarray) -> np.ndarray:
+    (x0, y0, x1, y1), holes = _SPEC_FREE[name]
+    x, y = xy[..., 0], xy[..., 1]
+    free = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    for a, b, c, d in holes:
+        free &= ~((x > a) & (x < c) & (y > b) & (y < d))
+    return free
+
+
+def _grid(name: str, step: float = 0.25) -> np.ndarray:
+    """Points off every cell boundary (offset by step/2), 2 units beyond the free region."""
+    (x0, y0, x1, y1), _ = _SPEC_FREE[name]
+    xs = np.arange(x0 - 2, x1 + 2, step) + step / 2
+    ys = np.arange(y0 - 2, y1 + 2, step) + step / 2
+    return np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+
+
+def _wrap(a):
+    return jnp.where(a > math.pi, a - 2 * math.pi, jnp.where(a < -math.pi, a + 2 * math.pi, a))
+
+
+def _waypoint_action(obs, idx, wps):
+    """obs [10], idx [] int, wps [K, 2] → (action [2], idx). Turn toward the waypoint, drive
+    when aligned, switch to the next waypoint within 0.5."""
+    xy, th = obs[:2], obs[2]
+    close = jnp.linalg.norm(wps[idx] - xy) < 0.5
+    idx = jnp.minimum(idx + close.astype(jnp.int32), wps.shape[0] - 1)
+    d = wps[idx] - xy
+    dist = jnp.linalg.norm(d)
+    err = _wrap(jnp.arctan2(d[1], d[0]) - th)
+    a1 = jnp.clip(err, -0.25, 0.25)
+    a0 = jnp.where(jnp.abs(err - a1) < 0.2, jnp.minimum(dist, 1.0), 0.0)
+    return jnp.stack([a0, a1]), idx
+
+
+class _Rollouts:
+    """Per maze: the env, and `run(key, goals [E,2], actions [T,E,2], scripted [E])`
+    → (final State, ag [T,E,2], success [T,E], obs [T,E,10])."""
+
+    def __init__(self):
+        self.envs, self.fns, self.cache = {}, {}, {}
+
+    def env(self, name):
+        if name not in self.envs:
+            self.envs[name] = envs_mjx.make(name)
+        return self.envs[name]
+
+    def wps(self, name):
+        w = list(_WAYPOINTS[name])
+        w += [w[-1]] * (_K - len(w))
+        return jnp.broadcast_to(jnp.asarray(w, jnp.float32)[None], (E, _K, 2))
+
+    def fn(self, name, env=None):
+        key = name if env is None else (name, id(env))
+        if key in self.fns:
+            return self.fns[key]
+        env = env or self.env(name)
+
+        @jax.jit
+        def run(rng, goals, actions, scripted, wps):
+            state = jax.vmap(env.reset_with_goal)(jax.random.split(rng, goals.shape[0]), goals)
+            idx = jnp.zeros(goals.shape[0], jnp.int32)
+
+            def body(carry, a_open):
+                state, idx = carry
+                a_wp, idx = jax.vmap(_waypoint_action)(state.obs, idx, wps)
+                a = jnp.where(scripted[:, None], a_wp, a_open)
+                state = jax.vmap(env.step)(state, a)
+                return (state, idx), (state.info["achieved_goal"], state.info["success"], state.obs)
+
+            (state, _), (ag, succ, obs) = jax.lax.scan(body, (state, idx), actions)
+            return state, ag, succ, obs
+
+        self.fns[key] = run
+        return run
+
+    def aggressive_actions(self, name, seed=1):
+        """Full speed forward with a random-walk heading: hits walls constantly."""
+        env = self.env(name)
+        k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
+        t = env.horizon
+        turn = jax.random.uniform(k1, (t, E), minval=-0.25, maxval=0.25)
+        turn = jnp.where(jax.random.uniform(k2, (t, E)) < 0.7, 0.0, turn)  # long straight runs
+        a0 = jnp.where(jax.random.uniform(k3, (1, E)) < 0.8, 1.0, -1.0) * jnp.ones((t, 1))
+        return jnp.stack([a0, turn], -1)
+
+    def main(self, name):
+        """Rows 0..E/2−1 scripted to the final goal, the rest aggressive. Cached."""
+        if name not in self.cache:
+            env = self.env(name)
+            goals = jnp.broadcast_to(env.final_goal, (E, 2))
+            scripted = jnp.arange(E) < E // 2
+            acts = self.aggressive_actions(name)
+            args = (jax.random.key(0), goals, acts, scripted, self.wps(name))
+            out = self.fn(name)(*args)
+            self.cache[name] = (args, jax.device_get(out))
+        return self.cache[name]
+
+
+@pytest.fixture(scope="module")
+def ro():
+    return _Rollouts()
+
+
+# ---- layout ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NAMES)
+def test_is_free_matches_spec(name, ro):
+    pts = _grid(name)
+    got = np.asarray(ro.env(name).is_free(jnp.asarray(pts)))
+    np.testing.assert_array_equal(got, spec_free(name, pts))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_is_free_margin(name, ro):
+    pts = _grid(name)
+    got = np.asarray(ro.env(name).is_free(jnp.asarray(pts), margin=0.5))
+    # With a max-norm margin, free ⇔ the 0.5-square around the point is free (corners suffice
+    # on a 0.25 grid offset by 0.125 as long as we also test the centre and edge midpoints).
+    offs = np.array([(dx, dy) for dx in (-0.5, 0, 0.5) for dy in (-0.5, 0, 0.5)])
+    want = np.all(spec_free(name, pts[:, None] + offs[None]), axis=1)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_layout_start_and_goal(name, ro):
+    env = ro.env(name)
+    lay = MazeLayout.parse(MAZES[name].layout)
+    assert lay.cell_centre(*lay.start_cell) == (0.0, 0.0)
+    assert bool(env.is_free(jnp.zeros(2), margin=1.5))
+    assert bool(env.is_free(env.final_goal, margin=1.5))
+    np.testing.assert_array_equal(env.goal_low, np.asarray(_SPEC_FREE[name][0][:2], np.float32))
+    np.testing.assert_array_equal(env.goal_high, np.asarray(_SPEC_FREE[name][0][2:], np.float32))
+
+
+def _geom_blocked(model: mujoco.MjModel, pts: np.ndarray) -> np.ndarray:
+    """pts [P, 2] → bool [P]: inside some wall geom (plane half-space or box) of the model."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    blocked = np.zeros(len(pts), bool)
+    for g in range(model.ngeom):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g)
+        if not name.startswith("wall"):
+            continue
+        pos, mat = data.geom_xpos[g], data.geom_xmat[g].reshape(3, 3)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+            n = mat[:, 2]
+            assert abs(n[2]) < 1e-9, "wall planes must be vertical"
+            blocked |= (pts - pos[:2]) @ n[:2] < 0
+        else:
+            assert model.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX
+            np.testing.assert_allclose(mat, np.eye(3), atol=1e-9)
+            size = model.geom_size[g]
+            # The box must span the sphere's height (z ∈ [0, 1]).
+            assert pos[2] - size[2] <= 0 and pos[2] + size[2] >= 1
+            blocked |= np.all(np.abs(pts - pos[:2]) < size[:2], axis=1)
+    return blocked
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("walls", ["merged", "cells"])
+def test_mjx_wall_geoms_cover_exactly_the_walls(name, walls, ro):
+    env = ro.env(name) if walls == "merged" else envs_mjx.make(name, walls=walls)
+    model = env.mj_model
+    pts = _grid(name)
+    np.testing.assert_array_equal(_geom_blocked(model, pts), ~spec_free(name, pts))
+    n_wall = sum(
+        mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g).startswith("wall")
+        for g in range(model.ngeom)
+    )
+    if walls == "merged":
+        assert n_wall == 4 + {"PointUMaze": 1, "PointNMaze": 2, "PointSpiralMaze": 3}[name]
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_contact_filtering(name, ro):
+    """Only the sphere collides, and only with floor and walls (the arrow never does)."""
+    m = ro.env(name).mj_model
+    gname = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+    pairs = set()
+    for a in range(m.ngeom):
+        for b in range(a + 1, m.ngeom):
+            if m.geom_bodyid[a] == m.geom_bodyid[b]:
+                continue
+            if (m.geom_contype[a] & m.geom_conaffinity[b]) or (
+                m.geom_contype[b] & m.geom_conaffinity[a]
+            ):
+                pairs.add(frozenset((gname(a), gname(b))))
+    others = {gname(g) for g in range(m.ngeom)} - {"pointbody", "pointarrow"}
+    assert pairs == {frozenset(("pointbody", o)) for o in others}
+
+
+def test_layout_parse_rejects_bad_input():
+    with pytest.raises(ValueError, match="unknown cell"):
+        MazeLayout.parse("BBB / BXB / BBB")
+    with pytest.raises(ValueError, match="start"):
+        MazeLayout.parse("BBB / BEB / BBB")
+    with pytest.raises(ValueError, match="outer ring"):
+        MazeLayout.parse("BBB / BRE / BBB").mjx_walls()
+    assert LAYOUTS["U"] == "BBBBB / BREEB / BBBEB / BEEEB / BBBBB"
+
+
+# ---- manual wall check against a float64 loop of the reference semantics --------------------
+def _ref_wall_check(lines, old, new, restitution=0.8):
+    """Undirected segment-vs-segment test, nearest crossing, reflect, revert if still crossing."""
+
+    def crossings(a, b):
+        out = []
+        for c, d in lines:
+            r, s = b - a, d - c
+            den = r[0] * s[1] - r[1] * s[0]
+            if abs(den) < 1e-12:
+                continue
+            q = c - a
+            t = (q[0] * s[1] - q[1] * s[0]) / den
+            u = (q[0] * r[1] - q[1] * r[0]) / den
+            if 0 <= t <= 1 and 0 <= u <= 1:
+                out.append((t, c, d))
+        return out
+
+    hits = crossings(old, new)
+    if not hits:
+        return new
+    t, c, d = min(hits, key=lambda h: h[0])
+    p = old + t * (new - old)
+    tang = (d - c) / np.linalg.norm(d - c)
+    foot = c + np.dot(new - c, tang) * tang
+    refl = 2 * foot - new
+    pos = p + restitution * (refl - p)
+    return old if crossings(old, pos) else pos
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_wall_check_matches_reference_loop(name, ro):
+    env = ro.env(name)
+    wl = env.layout.wall_lines(0.4)
+    lines = [
+        (c - wl.half_length * t, c + wl.half_length * t)
+        for c, t in zip(wl.centre.astype(np.float64), wl.tangent.astype(np.float64), strict=True)
+    ]
+    rng = np.random.default_rng(0)
+    (x0, y0, x1, y1), _ = _SPEC_FREE[name]
+    cand = rng.uniform((x0, y0), (x1, y1), size=(4000, 2))
+    old = cand[np.asarray(env.is_free(jnp.asarray(cand), margin=0.45))][:600]
+    new = old + rng.uniform(-1.5, 1.5, size=old.shape)
+    got = np.asarray(jax.jit(jax.vmap(env._wall_check))(jnp.asarray(old), jnp.asarray(new)))
+    want = np.stack([_ref_wall_check(lines, o, n) for o, n in zip(old, new, strict=True)])
+    moved = np.any(np.abs(want - new) > 1e-6, axis=1)
+    assert moved.sum() > 50  # the sample really exercises the walls
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    assert np.all(np.asarray(env.is_free(jnp.asarray(got), margin=0.399)))
+
+
+def test_wall_check_closed_form(ro):
+    env = ro.env("PointUMaze")
+    check = jax.jit(env._wall_check)
+    # East outer line at x = 10 − 0.4: crossing at 9.6, reflected 0.8 of the way back.
+    got = check(jnp.array([8.0, 0.0]), jnp.array([10.0, 0.0]))
+    np.testing.assert_allclose(got, [9.6 - 0.8 * 0.4, 0.0], atol=1e-5)
+    # Into the NE corner: the bounce off x = 9.6 crosses y = 9.6 → stay at the old position.
+    got = check(jnp.array([9.5, 9.0]), jnp.array([9.9, 9.9]))
+    np.testing.assert_array_equal(got, [9.5, 9.0])
+    # A free move is untouched.
+    got = check(jnp.array([0.0, 0.0]), jnp.array([1.0, 0.5]))
+    np.testing.assert_array_equal(got, [1.0, 0.5])
+
+
+# ---- rollouts ------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", NAMES)
+def test_scripted_policy_reaches_final_goal(name, ro):
+    env = ro.env(name)
+    _, (_, ag, succ, _) = ro.main(name)
+    succ = succ[:, : E // 2]
+    assert succ.any(axis=0).all(), f"{(~succ.any(axis=0)).sum()} scripted episodes failed"
+    first = succ.argmax(axis=0)
+    assert first.max() < env.horizon
+    d = np.linalg.norm(ag[first, np.arange(E // 2)] - np.asarray(env.final_goal), axis=-1)
+    assert np.all(d <= env.success_radius)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_driving_into_walls_never_crosses_them(name, ro):
+    env = ro.env(name)
+    _, (_, ag, _, obs) = ro.main(name)
+    assert np.all(np.isfinite(obs))
+    assert np.all(np.asarray(env.is_free(jnp.asarray(ag), margin=0.35)))
+    # Not vacuous: the aggressive half spends many steps pressed against walls.
+    agg = ag[:, E // 2 :]
+    near = ~np.asarray(env.is_free(jnp.asarray(agg), margin=0.6))
+    assert near.mean() > 0.1
+    # As in the reference, the physics step runs at the kinematic target, before the manual
+    # check pulls the point back, so a move into a wall meets a deep contact and leaves a large
+    # velocity in the observation (clipped to ±10 only before the next step). Guard: no blow-up.
+    assert np.abs(obs[..., 3:6]).max() < 200.0
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_determinism_bit_identical(name, ro):
+    args, (_, ag, succ, obs) = ro.main(name)
+    _, ag2, succ2, obs2 = jax.device_get(ro.fn(name)(*args))
+    np.testing.assert_array_equal(ag, ag2)
+    np.testing.assert_array_equal(obs, obs2)
+    np.testing.assert_array_equal(succ, succ2)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shapes_under_vmap_and_jit(name, ro):
+    env = ro.env(name)
+    _, (state, ag, succ, obs) = ro.main(name)
+    t = env.horizon
+    assert env.observation_size == 10 and env.action_size == 2 and env.goal_size == 2
+    assert obs.shape == (t, E, 10) and ag.shape == (t, E, 2) and succ.shape == (t, E)
+    assert state.obs.shape == (E, 10) and state.reward.shape == (E,) and state.done.shape == (E,)
+    assert state.info["steps"].shape == (E,) and np.all(state.info["steps"] == t)
+    assert np.all(state.done == 1.0)
+    np.testing.assert_array_equal(state.reward, state.info["success"] - 1.0)
+    np.testing.assert_array_equal(obs[..., 6:8], ag)  # policy obs = [raw, ag, goal]
+    np.testing.assert_array_equal(obs[..., :2], ag)
+    np.testing.assert_array_equal(obs[..., 8:], np.broadcast_to(env.final_goal, (t, E, 2)))
+    # Unbatched step: shapes by tracing only; a batched action without vmap is rejected.
+    s0 = jax.eval_shape(env.reset, jax.random.key(0))
+    s1 = jax.eval_shape(env.step, s0, jax.ShapeDtypeStruct((2,), jnp.float32))
+    assert s1.obs.shape == (10,) and s1.reward.shape == ()
+    assert s1.info["achieved_goal"].shape == (2,)
+    with pytest.raises(ValueError, match="vmap"):
+        jax.eval_shape(env.step, s0, jax.ShapeDtypeStruct((4, 2), jnp.float32))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_reset_distribution(name, ro):
+    env = ro.env(name)
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 512))
+    q, v = np.asarray(s.pipeline_state.qpos), np.asarray(s.pipeline_state.qvel)
+    assert np.all(np.abs(q) <= 0.1) and np.abs(q).max() > 0.09
+    assert abs(v.std() - 0.1) < 0.01 and abs(v.mean()) < 0.01
+    np.testing.assert_array_equal(s.obs[:, :6], np.concatenate([q, v], 1))
+    np.testing.assert_array_equal(s.info["steps"], 0)
+
+
+def test_nan_action_replaced_and_counted(ro):
+    name = "PointUMaze"
+    env = ro.env(name)
+    args, _ = ro.main(name)
+    key, goals, actions, scripted, wps = args
+    scripted = jnp.zeros(E, bool)
+    bad = (jnp.arange(env.horizon)[:, None] % 10 == 3) & (jnp.arange(E)[None] < 8)  # [T, E]
+    a_nan = actions.at[..., 0].set(jnp.where(bad, jnp.nan, actions[..., 0]))
+    a_zero = actions.at[..., 0].set(jnp.where(bad, 0.0, actions[..., 0]))
+    run = ro.fn(name)
+    s_nan, ag_nan, _, obs_nan = jax.device_get(run(key, goals, a_nan, scripted, wps))
+    s_zero, ag_zero, _, _ = jax.device_get(run(key, goals, a_zero, scripted, wps))
+    assert np.all(np.isfinite(obs_nan))
+    np.testing.assert_array_equal(ag_nan, ag_zero)  # NaN entries act as 0
+    np.testing.assert_array_equal(s_nan.metrics["nan_actions"], np.asarray(bad.sum(0), np.float32))
+    np.testing.assert_array_equal(s_zero.metrics["nan_actions"], 0.0)
+
+
+def test_actions_are_clipped_to_the_box(ro):
+    name = "PointUMaze"
+    env = ro.env(name)
+    args, _ = ro.main(name)
+    key, goals, actions, _, wps = args
+    scripted = jnp.zeros(E, bool)
+    run = ro.fn(name)
+    big = 5.0 * actions
+    clipped = jnp.clip(big, env.action_low[None, None], env.action_high[None, None])
+    _, ag1, _, _ = jax.device_get(run(key, goals, big, scripted, wps))
+    _, ag2, _, _ = jax.device_get(run(key, goals, clipped, scripted, wps))
+    np.testing.assert_array_equal(ag1, ag2)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_first_step_kinematics(name, ro):
+    """Step 1 (no wall within reach of the start) against the closed form of the kinematic step
+    followed by one semi-implicit Euler step: q1 = q_kin + dt·v1, v1 the velocity after it."""
+    env = ro.env(name)
+    args, (_, ag, _, obs) = ro.main(name)
+    key, goals, actions, _, _ = args
+    s0 = jax.device_get(jax.vmap(env.reset_with_goal)(jax.random.split(key, E), goals))
+    q0 = np.asarray(s0.pipeline_state.qpos, np.float64)
+    a = np.asarray(actions[0], np.float64)
+    rows = slice(E // 2, E)  # open-loop rows: the actions above are the ones applied
+    th = q0[:, 2] + a[:, 1]
+    th = np.where(th > np.pi, th - 2 * np.pi, np.where(th < -np.pi, th + 2 * np.pi, th))
+    v1 = np.asarray(obs[0, :, 3:6], np.float64)
+    xy = q0[:, :2] + np.stack([np.cos(th), np.sin(th)], -1) * a[:, :1] + env.dt * v1[:, :2]
+    np.testing.assert_allclose(ag[0, rows], xy[rows], atol=1e-5)
+    np.testing.assert_allclose(obs[0, rows, 2], (th + env.dt * v1[:, 2])[rows], atol=1e-5)
+
+
+# ---- goal handling -------------------------------------------------------------------------
+def test_success_exactly_at_radius(ro):
+    env = ro.env("PointUMaze")
+    ag = jnp.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0], [-3.0, 4.0]])
+    g = jnp.array([[1.5, 2.0], [1.0, 1.5], [1.0, np.nextafter(np.float32(2.5), np.float32(3))],
+                   [-3.0, 4.0]])
+    np.testing.assert_array_equal(env.is_success(ag, g), [True, True, False, True])
+    assert env.success_radius == 0.5
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_with_goal_changes_only_goal_and_success(name, ro):
+    env = ro.env(name)
+    _, (state, _, _, _) = ro.main(name)
+    ag = state.info["achieved_goal"]
+    new_goals = np.where(np.arange(E)[:, None] % 2 == 0, ag, ag + np.float32(3.0))
+    s2 = jax.device_get(jax.vmap(env.with_goal)(state, jnp.asarray(new_goals)))
+    np.testing.assert_array_equal(s2.obs[:, :8], state.obs[:, :8])
+    np.testing.assert_array_equal(s2.obs[:, 8:], new_goals)
+    np.testing.assert_array_equal(s2.info["goal"], new_goals)
+    np.testing.assert_array_equal(s2.info["success"], (np.arange(E) % 2 == 0).astype(np.float32))
+    for k in ("achieved_goal", "steps"):
+        np.testing.assert_array_equal(s2.info[k], state.info[k])
+    np.testing.assert_array_equal(s2.reward, state.reward)
+    np.testing.assert_array_equal(s2.done, state.done)
+    jax.tree.map(np.testing.assert_array_equal, s2.pipeline_state, state.pipeline_state)
+
+
+def test_auto_reset_only_done_envs(ro):
+    name = "PointNMaze"
+    env = ro.env(name)
+    _, (state, _, _, _) = ro.main(name)
+    done = (np.arange(E) % 3 == 0).astype(np.float32)
+    state = state.replace(done=jnp.asarray(done))
+    goals = jnp.asarray(np.random.default_rng(0).uniform(-2, 10, (E, 2)), jnp.float32)
+    out = jax.device_get(
+        jax.jit(lambda s, k, g: envs_mjx.auto_reset(env, s, k, g))(state, jax.random.key(9), goals)
+    )
+    d = done > 0
+    np.testing.assert_array_equal(out.info["goal"][d], np.asarray(goals)[d])
+    np.testing.assert_array_equal(out.info["steps"][d], 0)
+    np.testing.assert_array_equal(out.obs[d, 8:], np.asarray(goals)[d])
+    assert np.all(np.abs(out.pipeline_state.qpos[d]) <= 0.1)
+    np.testing.assert_array_equal(out.done[d], 0.0)
+    keep = lambda a, b: np.testing.assert_array_equal(np.asarray(a)[~d], np.asarray(b)[~d])
+    jax.tree.map(keep, out.pipeline_state, state.pipeline_state)
+    keep(out.obs, state.obs)
+    keep(out.info["goal"], state.info["goal"])
+    keep(out.info["steps"], state.info["steps"])
+    with pytest.raises(ValueError, match="goals shape"):
+        envs_mjx.auto_reset(env, state, jax.random.key(0), goals[:3])
+
+
+# ---- registry ------------------------------------------------------------------------------
+def test_registry_and_overrides():
+    assert set(NAMES) <= set(envs_mjx.names())
+    with pytest.raises(ValueError, match="PointUMaze") as e:
+        envs_mjx.make("PointUMazee")
+    assert all(n in str(e.value) for n in NAMES)
+    with pytest.raises(ValueError, match="bogus"):
+        envs_mjx.make("PointUMaze", bogus=1)
+    with pytest.raises(ValueError, match="integrator"):
+        envs_mjx.make("PointUMaze", integrator="rk5")
+    env = envs_mjx.make("PointSpiralMaze", horizon=7)
+    assert env.horizon == 7 and env.spec.final_goal == (8.0, -8.0)
+    for name, t, g in [("PointUMaze", 100, (0, 8)), ("PointNMaze", 100, (8, 16)),
+                       ("PointSpiralMaze", 200, (8, -8))]:
+        spec = envs_mjx.make(name).spec
+        assert spec.horizon == t and spec.final_goal == g and spec.success_radius == 0.5
+        assert spec.action_low == (-1.0, -0.25) and spec.action_high == (1.0, 0.25)
+    m = envs_mjx.make("PointUMaze", **REFERENCE_PHYSICS).mj_model
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and m.opt.timestep == 0.02
+
+
+# ---- physics choice: fast (Euler, merged walls) vs reference physics -------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("name", NAMES)
+def test_euler_matches_reference_physics_outcomes(name, ro):
+    """The decision test for the fast physics: the same scripted episodes under the default
+    physics and under REFERENCE_PHYSICS (RK4, a box per wall cell, arrow collisions, default
+    solver) succeed alike, with first-success steps within 0.25 steps on average."""
+    env_fast = ro.env(name)
+    env_ref = envs_mjx.make(name, **REFERENCE_PHYSICS)
+    args, _ = ro.main(name)
+    key, goals, actions, _, wps = args
+    n = 32
+    out = {}
+    for tag, env in (("fast", env_fast), ("ref", env_ref)):
+        run = ro.fn(name, env)
+        out[tag] = jax.device_get(
+            run(key, goals[:n], actions[:, :n], jnp.ones(n, bool), wps[:n])
+        )
+    s_fast, s_ref = out["fast"][2], out["ref"][2]
+    assert s_fast.any(0).all() and s_ref.any(0).all()
+    gap = np.abs(s_fast.argmax(0).astype(float) - s_ref.argmax(0))
+    assert gap.mean() <= 0.25, gap
