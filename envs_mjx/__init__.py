@@ -10,4 +10,7 @@ from envs_mjx.base import GoalEnv, GoalEnvSpec, State, auto_reset, make, names, 
 # Env modules register themselves on import (add new ones here).
 from envs_mjx import point_maze  # noqa: F401
 
+# isort: split
+from envs_mjx import ant_maze  # noqa: F401
+
 __all__ = ["GoalEnv", "GoalEnvSpec", "State", "auto_reset", "make", "names", "register"]

@@ -1,0 +1,319 @@
+"""MJX `AntUMaze` ("Ant Locomotion", AntMazeSmall; SPEC §1.2): the gym ant in the U maze.
+
+Model (written below as an MJCF string, `ant_maze_xml`):
+  - the standard gym ant: timestep 0.01, frame skip 5 (0.05 s per env step); joint defaults
+    armature 1, damping 1, limited; geom defaults density 5, friction (1, .5, .5), margin 0.01,
+    condim 3; torso sphere r 0.25 at z 0.75 on a free joint; per leg an `aux` capsule on the torso,
+    an upper-leg capsule (hip, ±30°) and a lower-leg capsule (ankle, [30°, 70°] or [−70°, −30°]),
+    all r 0.08; 8 motors, gear 30, ctrl ±1, in gym's actuator order (hip_4, ankle_4, hip_1, …).
+  - the U maze (cell 4): free space [−2, 10]² minus [−2, 6]×[2, 6]. The outer ring is 4 inward
+    planes (x = −2, x = 10, y = −2, y = 10) and the inner wall one merged box of half-size
+    (4, 2, 1) at (2, 4, 1): same free space as the reference's wall cells, 5 wall geoms instead of
+    18 boxes. Walls are physical (no manual collision). No termination on flips.
+  - raw obs = qpos[:15] ++ qvel[:14] (29); achieved goal = torso xy (qpos[:2]); success radius 1.0;
+    horizon 300; final goal (0, 8); goal bounds [−2, 10]². Reset: qpos = qpos0 + U(±0.1),
+    qvel = N(0, 0.1²) (qpos0: torso at (0, 0, 0.75), identity quaternion, all hinges 0, so the
+    ankles start outside their limit range exactly as in the reference).
+
+Choices for speed (MJX evaluates every candidate contact slot of every env every step, SPEC §3),
+each behind an `AntUMazeConfig` field so the reference behaviour stays reachable:
+  - contact filtering (`contacts="fast"`, default) with contype/conaffinity bits
+    (1 = floor, 2 = walls): only the torso sphere and the 4 lower legs collide, with the floor and
+    the walls; the aux and upper-leg capsules collide with nothing (they still give mass); ant
+    geoms never collide with each other (as in gym, whose geoms have conaffinity 0). 9 ant geoms ×
+    (floor + 4 planes + box) = 54 candidate contacts. `contacts="all"` lets every ant geom touch
+    floor and walls (the reference), 13 geoms, 130 candidates.
+  - `max_contact_points` (default 16, MJX's custom numeric): the solver keeps only the 16 most
+    penetrating candidates (the feet give ≤ 8 floor contacts; the rest is headroom for walls).
+  - integrator Euler (default; `integrator="rk4"` for the reference). MJX's RK4 runs the whole
+    `forward` (collision + solve) 4 times per physics step. tests/test_ant_maze.py compares the
+    default MJX env against native MuJoCo with the reference options (RK4, all contacts, default
+    solver) on task-level statistics under fixed torque sequences (torso displacement mean/spread)
+    and they agree within the tolerances stated there; see that test for the numbers.
+  - Newton solver with `solver_iterations=4`, `ls_iterations=8`, dense Jacobian; Euler damping
+    integrated implicitly (MuJoCo's default; `eulerdamp=False` skips its extra factorisation).
+
+Non-finite physics: if any of qpos/qvel becomes non-finite after a step, that env is reset to a
+fresh random start inside `step` (its goal and step counter kept), and `metrics["nan_physics"]`
+counts it, so rollouts never carry NaN. Starts draw their noise from `info["rng"]`, a per-env key
+that `reset` seeds and `step` advances. Resets write qpos/qvel into a cached `mjx.Data` without a
+`forward` pass (reset is evaluated for every env whenever a batched auto-reset runs); the derived
+fields of a fresh `pipeline_state` (xpos, contacts, …) are those of the default pose until the
+first step, while obs and achieved goal come from qpos/qvel only and are exact.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from mujoco import mjx
+
+from envs_mjx.base import GoalEnv, GoalEnvSpec, State, register
+from envs_mjx.maze_layout import U_MAZE, MazeLayout
+
+__all__ = [
+    "AntUMazeConfig",
+    "AntUMaze",
+    "OFFICIAL",
+    "PRESETS",
+    "ant_maze_xml",
+    "make",
+    "U_LAYOUT",
+]
+
+# The U maze of the point mazes (SPEC §1.1, cell 4): free space [−2, 10]² minus [−2, 6]×[2, 6].
+U_LAYOUT = MazeLayout.parse(U_MAZE)
+WALL_HALF_HEIGHT = 1.0
+TORSO_RADIUS = 0.25
+
+_INTEGRATORS = {"euler": "Euler", "rk4": "RK4", "implicitfast": "implicitfast"}
+_CONTACTS = ("fast", "all")
+
+
+@dataclasses.dataclass(frozen=True)
+class AntUMazeConfig:
+    """Static options of the ant U maze (see the module docstring for why each default)."""
+
+    integrator: str = "euler"  # "euler" | "rk4" (reference) | "implicitfast"
+    contacts: str = "fast"  # "fast": torso + lower legs only; "all": every ant geom (reference)
+    max_contact_points: int = 8  # −1: keep every candidate contact
+    solver_iterations: int = 4
+    ls_iterations: int = 8
+    eulerdamp: bool = True
+    timestep: float = 0.00625  # 0.05 s per env step = timestep × frame_skip
+    frame_skip: int = 8
+    reset_noise: float = 0.1
+    horizon: int = 300
+
+    def __post_init__(self):
+        if self.integrator not in _INTEGRATORS:
+            raise ValueError(f"integrator {self.integrator!r} not in {tuple(_INTEGRATORS)}")
+        if self.contacts not in _CONTACTS:
+            raise ValueError(f"contacts {self.contacts!r} not in {_CONTACTS}")
+        for name in ("solver_iterations", "ls_iterations", "frame_skip", "horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be ≥ 1")
+        if self.max_contact_points == 0 or self.max_contact_points < -1:
+            raise ValueError(f"max_contact_points={self.max_contact_points} must be −1 or ≥ 1")
+        if not self.timestep > 0:
+            raise ValueError(f"timestep={self.timestep} must be > 0")
+        if self.reset_noise < 0:
+            raise ValueError(f"reset_noise={self.reset_noise} must be ≥ 0")
+
+
+# (leg name, hip offset direction (sx, sy), ankle range in degrees); gym's ant.
+_LEGS = (
+    ("1", (1.0, 1.0), (30, 70)),
+    ("2", (-1.0, 1.0), (-70, -30)),
+    ("3", (-1.0, -1.0), (-70, -30)),
+    ("4", (1.0, -1.0), (30, 70)),
+)
+_ACTUATED = ("hip_4", "ankle_4", "hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3")
+
+
+def ant_maze_xml(config: AntUMazeConfig = AntUMazeConfig()) -> str:
+    """The MJCF of the ant U maze for `config` (also loadable by native MuJoCo)."""
+    # contype/conaffinity bits: 1 = floor, 2 = walls. Ant geoms carry the contype, world geoms
+    # the conaffinity, so ant geoms never pair with each other.
+    touch = 'contype="3" conaffinity="0"'
+    quiet = touch if config.contacts == "all" else 'contype="0" conaffinity="0"'
+    legs = []
+    for name, (sx, sy), (lo, hi) in _LEGS:
+        ax, ay = (-1, 1) if sx * sy > 0 else (1, 1)  # gym's ankle axes
+        legs.append(f"""
+      <body name="leg_{name}" pos="0 0 0">
+        <geom name="aux_{name}_geom" fromto="0 0 0 {0.2 * sx} {0.2 * sy} 0" {quiet}/>
+        <body name="aux_{name}" pos="{0.2 * sx} {0.2 * sy} 0">
+          <joint name="hip_{name}" type="hinge" axis="0 0 1" range="-30 30"/>
+          <geom name="upper_{name}_geom" fromto="0 0 0 {0.2 * sx} {0.2 * sy} 0" {quiet}/>
+          <body name="lower_{name}" pos="{0.2 * sx} {0.2 * sy} 0">
+            <joint name="ankle_{name}" type="hinge" axis="{ax} {ay} 0" range="{lo} {hi}"/>
+            <geom name="ankle_{name}_geom" fromto="0 0 0 {0.4 * sx} {0.4 * sy} 0" {touch}/>
+          </body>
+        </body>
+      </body>""")
+    motors = "\n".join(
+        f'    <motor joint="{j}" gear="30" ctrllimited="true" ctrlrange="-1 1"/>' for j in _ACTUATED
+    )
+    walls = U_LAYOUT.mjx_walls()
+    x0, y0, x1, y1 = walls.interior
+    h = WALL_HALF_HEIGHT
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    hx, hy = (x1 - x0) / 2, (y1 - y0) / 2
+    wall = 'contype="0" conaffinity="2"'
+    wall_geoms = []
+    for k, ((px, py), (nx, ny)) in enumerate(walls.planes.tolist()):
+        # A plane's collision surface is infinite; pos picks the wall line, size is cosmetic.
+        pos = (px, cy) if nx != 0 else (cx, py)
+        size = (h, hy) if nx != 0 else (hx, h)
+        wall_geoms.append(
+            f'    <geom name="wall_plane_{k}" type="plane" pos="{pos[0]} {pos[1]} {h}" '
+            f'zaxis="{nx} {ny} 0" size="{size[0]} {size[1]} 0.1" {wall}/>'
+        )
+    for k, (bx0, by0, bx1, by1) in enumerate(walls.boxes.tolist()):
+        wall_geoms.append(
+            f'    <geom name="wall_box_{k}" type="box" '
+            f'pos="{(bx0 + bx1) / 2} {(by0 + by1) / 2} {h}" '
+            f'size="{(bx1 - bx0) / 2} {(by1 - by0) / 2} {h}" {wall}/>'
+        )
+    wall_xml = "\n".join(wall_geoms)
+    numeric = ""
+    if config.max_contact_points > 0:
+        numeric = (
+            f'  <custom><numeric name="max_contact_points" '
+            f'data="{config.max_contact_points}"/></custom>\n'
+        )
+    eulerdamp = "enable" if config.eulerdamp else "disable"
+    return f"""<mujoco model="ant_u_maze">
+  <compiler angle="degree" inertiafromgeom="true"/>
+  <option timestep="{config.timestep}" integrator="{_INTEGRATORS[config.integrator]}"
+          solver="Newton" iterations="{config.solver_iterations}"
+          ls_iterations="{config.ls_iterations}" jacobian="dense">
+    <flag eulerdamp="{eulerdamp}"/>
+  </option>
+{numeric}  <default>
+    <joint armature="1" damping="1" limited="true"/>
+    <geom type="capsule" size="0.08" condim="3" density="5.0" friction="1 0.5 0.5"
+          margin="0.01"/>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" pos="{cx} {cy} 0" size="{hx + 2} {hy + 2} 0.1"
+          contype="0" conaffinity="1"/>
+{wall_xml}
+    <body name="torso" pos="0 0 0.75">
+      <joint name="root" type="free" armature="0" damping="0" limited="false" margin="0.01"/>
+      <geom name="torso_geom" type="sphere" size="{TORSO_RADIUS}" {touch}/>{"".join(legs)}
+    </body>
+  </worldbody>
+  <actuator>
+{motors}
+  </actuator>
+</mujoco>
+"""
+
+
+class AntUMaze(GoalEnv):
+    """The ant U maze as a `GoalEnv` (module docstring has the model and the choices)."""
+
+    def __init__(self, config: AntUMazeConfig = AntUMazeConfig()):
+        self.config = config
+        self.mj_model = mujoco.MjModel.from_xml_string(ant_maze_xml(config))
+        self.sys = mjx.put_model(self.mj_model)
+        mj_data = mujoco.MjData(self.mj_model)
+        mujoco.mj_forward(self.mj_model, mj_data)
+        self._data0 = mjx.put_data(self.mj_model, mj_data)
+        self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+        self.spec = GoalEnvSpec(
+            name="AntUMaze",
+            obs_size=self.mj_model.nq + self.mj_model.nv,  # 15 + 14
+            action_size=self.mj_model.nu,
+            goal_size=2,
+            horizon=config.horizon,
+            success_radius=1.0,
+            final_goal=(0.0, 8.0),
+            goal_low=(-2.0, -2.0),
+            goal_high=(10.0, 10.0),
+            action_low=(-1.0,) * self.mj_model.nu,
+            action_high=(1.0,) * self.mj_model.nu,
+        )
+
+    # ---- physics ------------------------------------------------------------------------------
+    def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
+        """Random start: qpos0 + U(±noise) [15], qvel ~ N(0, noise²) [14]."""
+        k_pos, k_vel = jax.random.split(rng)
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        s = self.config.reset_noise
+        qpos = self._qpos0 + jax.random.uniform(k_pos, (nq,), jnp.float32, -s, s)
+        qvel = s * jax.random.normal(k_vel, (nv,), jnp.float32)
+        data = self._data0.replace(
+            qpos=qpos,
+            qvel=qvel,
+            ctrl=jnp.zeros_like(self._data0.ctrl),
+            qacc_warmstart=jnp.zeros_like(self._data0.qacc_warmstart),
+            time=jnp.zeros_like(self._data0.time),
+        )
+        return data, self._raw_obs(data), qpos[:2]
+
+    def _step_physics(
+        self, pipeline_state: Any, action: jax.Array
+    ) -> tuple[Any, jax.Array, jax.Array]:
+        """`frame_skip` physics steps under ctrl = action [8]."""
+        data = pipeline_state.replace(ctrl=action)
+        # MJX relies on implicit rank promotion internally (tests set it to "raise").
+        with jax.numpy_rank_promotion("allow"):
+            data = jax.lax.fori_loop(
+                0, self.config.frame_skip, lambda _, d: mjx.step(self.sys, d), data
+            )
+        return data, self._raw_obs(data), data.qpos[:2]
+
+    def _raw_obs(self, data: Any) -> jax.Array:
+        return jnp.concatenate([data.qpos, data.qvel]).astype(jnp.float32)
+
+    # ---- goal-env contract with the non-finite-physics guard ----------------------------------
+    def reset_with_goal(self, rng: jax.Array, goal: jax.Array) -> State:
+        """Fresh random start with `goal` [2]; info["rng"] seeds later NaN-recovery starts."""
+        k_env, k_next = jax.random.split(rng)
+        state = super().reset_with_goal(k_env, goal)
+        if jnp.issubdtype(k_next.dtype, jax.dtypes.prng_key):
+            k_next = jax.random.key_data(k_next)  # raw uint32 [2], so every info leaf is numeric
+        return state.replace(
+            metrics={**state.metrics, "nan_physics": jnp.zeros((), jnp.float32)},
+            info={**state.info, "rng": k_next},
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One env step (base class), then any env whose qpos/qvel turned non-finite is replaced
+        by a fresh start with the same goal and step counter (`metrics["nan_physics"]` += 1)."""
+        rng, k_reset = jax.random.split(jax.random.wrap_key_data(state.info["rng"]))
+        new = super().step(state, action)
+        ps = new.pipeline_state
+        bad = ~(jnp.all(jnp.isfinite(ps.qpos)) & jnp.all(jnp.isfinite(ps.qvel)))
+        goal = new.info["goal"]
+        fresh_ps, fresh_raw, fresh_ag = self._reset_physics(k_reset)
+        fresh_success = self.is_success(fresh_ag, goal).astype(jnp.float32)
+        fresh = new.replace(
+            pipeline_state=fresh_ps,
+            obs=self._policy_obs(fresh_raw, fresh_ag, goal),
+            reward=fresh_success - 1.0,
+            info={**new.info, "achieved_goal": fresh_ag, "success": fresh_success},
+        )
+        out = jax.tree.map(lambda f, n: jnp.where(bad, f, n), fresh, new)
+        return out.replace(
+            metrics={
+                **new.metrics,
+                "nan_physics": state.metrics["nan_physics"] + bad.astype(jnp.float32),
+            },
+            info={**out.info, "rng": jax.random.key_data(rng)},
+        )
+
+
+# The reference env's physics (gym ant options, every geom colliding, MuJoCo's default solver).
+OFFICIAL = dict(
+    integrator="rk4",
+    contacts="all",
+    max_contact_points=-1,
+    solver_iterations=100,
+    ls_iterations=50,
+    timestep=0.01,
+    frame_skip=5,
+)
+PRESETS = {"mjx": {}, "official": OFFICIAL}
+
+
+def make(preset: str = "mjx", **overrides: Any) -> AntUMaze:
+    """`AntUMaze` with `AntUMazeConfig(**PRESETS[preset], **overrides)`: preset "mjx" (default,
+    the fast options above) or "official" (the reference physics); unknown keys raise ValueError."""
+    if preset not in PRESETS:
+        raise ValueError(f"AntUMaze: unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    known = {f.name for f in dataclasses.fields(AntUMazeConfig)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"AntUMaze: unknown config keys {unknown}; known: {sorted(known)}")
+    return AntUMaze(AntUMazeConfig(**{**PRESETS[preset], **overrides}))
+
+
+register("AntUMaze", make)
