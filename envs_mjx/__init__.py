@@ -13,4 +13,7 @@ from envs_mjx import point_maze  # noqa: F401
 # isort: split
 from envs_mjx import ant_maze  # noqa: F401
 
+# isort: split
+from envs_mjx import sawyer_peg  # noqa: F401
+
 __all__ = ["GoalEnv", "GoalEnvSpec", "State", "auto_reset", "make", "names", "register"]

@@ -1,0 +1,436 @@
+"""MJX Sawyer peg envs of OUTPACE: `SawyerPegPush` and `SawyerPegPickPlace` (SPEC §1.3).
+
+One scene, two final goals. A step (0.0125 s = 5 × 0.0025 s, Euler, Newton) does
+
+    target ← clip(target + 0.01·a[:3], (−0.5, 0.2, 0.05), (0.5, 1.0, 0.5))   (the "mocap")
+    finger ctrl ← (a3, −a3)
+
+Raw observation (7): hand xyz, gripper opening clip(‖right − left pad‖ / 0.1, 0, 1), pegHead xyz;
+the base class appends achieved goal (= pegHead) and goal → 13. Success ‖pegHead − goal‖ ≤ 0.05.
+
+The scene keeps the task of the metaworld-v2 reference scene (mocap-welded Sawyer arm, mesh
+gripper, peg box on a table inside retaining walls) while being cheap in MJX: 8 dofs and exactly
+three contact slots (one contact each). Every simplification versus the reference:
+
+- **Arm → hand on three slide joints.** The reference welds a mocap body to the hand of a
+  7-dof arm (weld solref 0.02 1). Here the hand body rides on world-aligned slide joints x, y, z
+  whose position servos track the target (ctrl = target). The weld is a critically damped
+  spring of time constant 0.02 s (≈ ω 50 /s); the servos give the same law, per unit mass:
+  kp = 2500·m, joint damping 100·m (m = 1.1 kg, hand + fingers), gravity compensated
+  (`gravcomp`), so the hand sags 0 instead of ≈ 0.2 mm. The hand orientation is the reference's
+  fixed mocap quat (1, 0, 1, 0) built into the geometry (fingers point down), and it cannot
+  rotate at all (the weld allows tiny rotations). No arm links, no arm collisions.
+- **Hand point.** "hand xyz" is the servoed hand point (the reference's mocap-welded hand body).
+  The pads (world half-extents x 0.015, y 0.003, z 0.045, i.e. the reference box
+  0.045×0.003×0.015 turned by the mocap quat) hang with centres 0.005 below it, so at the lowest
+  target z = 0.05 their bottoms touch the table top (z = 0) and they span the whole peg height.
+  Open, the pad centres are 0.076 apart (opening 0.76) symmetric about the hand point; the
+  fingers (r_close ∈ [0, 0.04], l_close ∈ [−0.03, 0], axis +y, armature 100, damping 1000,
+  position actuators kp 400, ctrl ±1 as in the reference) meet at y = +0.005 fully closed. The
+  reference's finger/claw offsets come from its mesh model and are not reproduced exactly.
+- **Peg → three slide joints.** The reference peg is a free body with mass 0.1 and rotational
+  inertia 1e5 ("practically translation-only"); here it is exactly translation-only (slide x, y,
+  z, damping 0.005, mass 0.1). Everything in the scene then translates without rotating, which
+  makes the next three items exact up to the listed approximations:
+- **Walls → joint limits.** The retaining walls (inner faces at x = ±0.69, y = 0.21 / 0.99) are
+  the limits of the peg's x / y slide joints (peg centre x ∈ ±0.57, y ∈ [0.225, 0.975]). They
+  act on the peg only (as in the reference, where they collide with the peg only), are
+  frictionless, and are infinitely tall: the reference's walls are 0.12 tall, so a peg carried
+  higher could cross them there (only at y, as the hand's x range keeps the carried peg's ends
+  inside x = ±0.65). Visual wall boxes are kept (no collision).
+- **Peg ↔ table → one sphere contact.** A translating box on a plane needs one contact: a sphere
+  of radius 0.015 (the peg's half-height) at the peg centre vs the table plane gives the same
+  support height and friction (1). The reference box-on-plane has up to 4 contacts whose
+  positions matter only for torques, which a translation-only peg does not feel.
+- **Pads ↔ peg → one sphere contact per pad.** Two non-rotating boxes touch exactly when the pad
+  centre enters the Minkowski sum of the two boxes. Each pad collides through a sphere of radius
+  0.003 (its half-thickness) at its centre against an invisible peg box of half-size peg + pad −
+  0.003 = (0.132, 0.015, 0.057); the sum's edges are rounded by 3 mm, the only geometric
+  difference. Friction 2 (pads' 2, 0.1, 0.002; condim 3: torsional/rolling friction needs
+  rotation). One contact instead of box-box's 4 makes the contact 4× softer-stacked at equal
+  solref, i.e. slightly deeper (sub-mm) at equal force.
+- **No palm/finger-link/table collisions for the hand.** The target z ≥ 0.05 keeps the pads above
+  the table; a peg lying on the table (top z = 0.03) cannot reach the hand above the pads (z ≥
+  0.09). No pad ↔ pad contact (the fingers' limits stop them where the pads meet).
+- **Settled reset.** The reference simulates settling steps per reset; here the rest state (hand
+  at (0.4, 0.8, 0.2) with its target there, fingers open, peg dropped from z 0.02 onto the
+  table) is simulated once with native MuJoCo at construction (400 physics steps, velocities
+  then zeroed), and reset = that state with the peg's x, y shifted by U(±0.05) (translation-only,
+  so the shift is exact; `_reset_physics` runs no physics).
+- **Observation from qpos.** Positions are read from qpos (exact for slide joints), i.e. after the
+  last physics substep; `site_xpos` of an MJX step lags one substep behind. The sites pegHead
+  (−0.1, 0, 0), pegGrasp (0.03, 0, 0.01) and the pad sites are kept for rendering.
+- **Solver.** Newton, 6 iterations, 8 line-search iterations, pyramidal cones, no contact margin;
+  `max_contact_points` = 3 (all there are).
+
+Goal space (a box, `goal_low` / `goal_high`): where pegHead can be: x ∈ [−0.67, 0.47] (peg centre
+x ∈ ±0.57, head 0.1 behind it), y ∈ [0.225, 0.975], z ∈ [0.015, 0.5] (resting on the table up to
+the hand's highest target).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs_mjx import base
+
+__all__ = ["SawyerPegConfig", "SawyerPegEnv", "TASKS", "build_mjcf", "HAND_INIT", "PEG_INIT"]
+
+# ---- constants of the scene (SPEC §1.3) ------------------------------------------------------
+HAND_INIT = (0.4, 0.8, 0.2)
+PEG_INIT = (0.4, 0.8, 0.02)  # peg body (centre) before settling
+MOCAP_LOW = (-0.5, 0.2, 0.05)
+MOCAP_HIGH = (0.5, 1.0, 0.5)
+PEG_HALF = (0.12, 0.015, 0.015)
+PAD_HALF = (0.015, 0.003, 0.045)  # world axes (reference box 0.045×0.003×0.015 turned by quat)
+PAD_Z = -0.005  # pad centres below the hand point: bottoms at hand z − 0.05
+CLAW_Y = 0.05  # |y| of the claws (end-effector sites) when open (q = 0), as the reference
+PAD_Y_OPEN = 0.047  # |y| of the pad centres when open: 0.003 inside the claws, as the reference
+PEG_HEAD = (-0.1, 0.0, 0.0)
+PEG_GRASP = (0.03, 0.0, 0.01)
+WALL_X = 0.69  # inner faces of the retaining walls
+WALL_Y = (0.21, 0.99)
+WALL_HEIGHT = 0.12
+HAND_MASS = 1.0
+FINGER_MASS = 0.05
+WELD_OMEGA2 = 2500.0  # weld solref (0.02, 1): stiffness per unit mass 1/tc² …
+WELD_DAMP = 100.0  # … and damping per unit mass 2/tc
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskFacts:
+    final_goal: tuple[float, float, float]
+
+
+TASKS: dict[str, TaskFacts] = {
+    "SawyerPegPush": TaskFacts((-0.3, 0.4, 0.02)),
+    "SawyerPegPickPlace": TaskFacts((-0.3, 0.4, 0.2)),
+}
+
+GOAL_LOW = (-WALL_X + PEG_HALF[0] + PEG_HEAD[0], WALL_Y[0] + PEG_HALF[1], PEG_HALF[2])
+GOAL_HIGH = (WALL_X - PEG_HALF[0] + PEG_HEAD[0], WALL_Y[1] - PEG_HALF[1], MOCAP_HIGH[2])
+
+
+@dataclasses.dataclass(frozen=True)
+class SawyerPegConfig:
+    """Static options of the Sawyer peg scene (defaults: SPEC §1.3 with fast MJX physics)."""
+
+    frame_skip: int = 5
+    timestep: float = 0.0025
+    solver_iterations: int = 6  # MuJoCo default: 100
+    ls_iterations: int = 8  # MuJoCo default: 50
+    peg_noise: float = 0.05  # peg x, y ~ U(±peg_noise) around (0.4, 0.8)
+    horizon: int = 200
+    success_radius: float = 0.05
+    settle_steps: int = 400  # native-MuJoCo physics steps of the precomputed rest state
+    # "spheres": the fast contact model of the module docstring (3 slots);
+    # "boxes": the reference's contact geometry (pad boxes vs peg box, condim 4, box-on-plane
+    # table), 12 slots, for checking the fast model against it.
+    contacts: str = "spheres"
+
+    def __post_init__(self):
+        if self.frame_skip < 1:
+            raise ValueError(f"frame_skip {self.frame_skip} must be ≥ 1")
+        if not self.timestep > 0:
+            raise ValueError(f"timestep {self.timestep} must be > 0")
+        if self.solver_iterations < 1 or self.ls_iterations < 1:
+            raise ValueError(
+                f"solver_iterations={self.solver_iterations}, ls_iterations="
+                f"{self.ls_iterations} must be ≥ 1"
+            )
+        if not 0 <= self.peg_noise <= 0.1:
+            raise ValueError(f"peg_noise {self.peg_noise} must be in [0, 0.1]")
+        if self.horizon < 1:
+            raise ValueError(f"horizon {self.horizon} must be ≥ 1")
+        if not self.success_radius > 0:
+            raise ValueError(f"success_radius {self.success_radius} must be > 0")
+        if self.contacts not in ("spheres", "boxes"):
+            raise ValueError(f"contacts {self.contacts!r} not in ('spheres', 'boxes')")
+        if self.settle_steps < 1:
+            raise ValueError(f"settle_steps {self.settle_steps} must be ≥ 1")
+
+
+# The reference's contact geometry and solver (slow in MJX): make(name, **REFERENCE_PHYSICS).
+REFERENCE_PHYSICS: dict[str, Any] = dict(contacts="boxes", solver_iterations=100, ls_iterations=50)
+
+
+def _f(*v: float) -> str:
+    return " ".join(f"{x:.6g}" for x in v)
+
+
+def _stacked_solimp(solimp: tuple[float, float, float], n: int) -> tuple[float, float, float]:
+    """solimp (d0, dwidth, width) of one contact as stiff as `n` identical parallel ones: the
+    constraint regulariser R ∝ (1 − d)/d adds like parallel springs, so (1 − d)/d is divided by n.
+    """
+
+    def stack(d: float) -> float:
+        return 1.0 / (1.0 + (1.0 - d) / d / n)
+
+    return stack(solimp[0]), stack(solimp[1]), solimp[2]
+
+
+def build_mjcf(cfg: SawyerPegConfig) -> str:
+    """MJCF of the scene as a string (see the module docstring for the design)."""
+    m_total = HAND_MASS + 2 * FINGER_MASS
+    kp_hand = WELD_OMEGA2 * m_total
+    damp_hand = WELD_DAMP * m_total
+    px, py, pz = PEG_HALF
+    ax, ay, az = PAD_HALF
+    r = PAD_HALF[1]
+    pad_in = CLAW_Y - PAD_Y_OPEN
+    pad_imp = _f(*_stacked_solimp((0.95, 0.99, 0.01), 4))
+    table_imp = _f(*_stacked_solimp((0.9, 0.95, 0.001), 4))
+    wall_imp = table_imp  # a box against a wall box: up to 4 contacts in the reference
+    coll = (px + ax - r, py + ay - r, pz + az - r)
+    peg_x = (-WALL_X + px, WALL_X - px)
+    peg_y = (WALL_Y[0] + py, WALL_Y[1] - py)
+    if cfg.contacts == "spheres":
+        contact_xml = f"""<custom><numeric name="max_contact_points" data="3"/></custom>
+  <contact>
+    <pair geom1="table" geom2="peg_table_col" condim="3" friction="1 1 0.005 0.0001 0.0001"
+          solimp="{table_imp}"/>
+    <pair geom1="rightpad_col" geom2="peg_pad_col" condim="3" friction="2 2 0.1 0.002 0.002"
+          solref="0.01 1" solimp="{pad_imp}"/>
+    <pair geom1="leftpad_col" geom2="peg_pad_col" condim="3" friction="2 2 0.1 0.002 0.002"
+          solref="0.01 1" solimp="{pad_imp}"/>
+  </contact>"""
+    else:
+        contact_xml = """<contact>
+    <pair geom1="table" geom2="peg_geom" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+    <pair geom1="rightpad_geom" geom2="peg_geom" condim="4" friction="2 2 0.1 0.002 0.002"
+          solref="0.01 1" solimp="0.95 0.99 0.01"/>
+    <pair geom1="leftpad_geom" geom2="peg_geom" condim="4" friction="2 2 0.1 0.002 0.002"
+          solref="0.01 1" solimp="0.95 0.99 0.01"/>
+  </contact>"""
+    wt = 0.01  # visual wall half-thickness, outside the inner faces
+    wh = WALL_HEIGHT / 2
+    walls = [
+        ((-WALL_X - wt, 0.6, wh), (wt, 0.4, wh)),
+        ((WALL_X + wt, 0.6, wh), (wt, 0.4, wh)),
+        ((0.0, WALL_Y[0] - wt, wh), (0.7, wt, wh)),
+        ((0.0, WALL_Y[1] + wt, wh), (0.7, wt, wh)),
+    ]
+    wall_xml = "\n    ".join(
+        f'<geom name="wall{i}" type="box" pos="{_f(*p)}" size="{_f(*s)}" group="1" '
+        'rgba="0.6 0.5 0.4 0.5"/>'
+        for i, (p, s) in enumerate(walls)
+    )
+    return f"""<mujoco model="sawyer_peg">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{cfg.timestep:.6g}" integrator="Euler" solver="Newton" cone="pyramidal"
+          jacobian="dense" iterations="{cfg.solver_iterations}"
+          ls_iterations="{cfg.ls_iterations}"/>
+  <default>
+    <geom contype="0" conaffinity="0" condim="3" margin="0"/>
+    <joint limited="false" armature="0"/>
+  </default>
+  <worldbody>
+    <geom name="table" type="plane" pos="0 0.6 0" size="0.7 0.4 0.01" rgba="0.8 0.8 0.8 1"/>
+    {wall_xml}
+    <body name="hand" pos="0 0 0" gravcomp="1">
+      <joint name="hand_x" type="slide" axis="1 0 0" damping="{damp_hand:.6g}"/>
+      <joint name="hand_y" type="slide" axis="0 1 0" damping="{damp_hand:.6g}"/>
+      <joint name="hand_z" type="slide" axis="0 0 1" damping="{damp_hand:.6g}"/>
+      <inertial pos="0 0 0" mass="{HAND_MASS}" diaginertia="0.01 0.01 0.01"/>
+      <geom name="palm" type="box" pos="0 0 0.06" size="0.02 0.05 0.02" group="1"
+            rgba="0.3 0.3 0.35 1"/>
+      <site name="hand_site" pos="0 0 0" size="0.005"/>
+      <body name="rightclaw" pos="{_f(0, -CLAW_Y, PAD_Z)}" gravcomp="1">
+        <joint name="r_close" type="slide" axis="0 1 0" range="0 0.04" limited="true"
+               armature="100" damping="1000"/>
+        <inertial pos="0 0 0" mass="{FINGER_MASS}" diaginertia="1e-4 1e-4 1e-4"/>
+        <geom name="rightpad_geom" type="box" pos="{_f(0, pad_in, 0)}" size="{_f(ax, ay, az)}"
+              group="1" rgba="0.9 0.2 0.2 1"/>
+        <geom name="rightpad_col" type="sphere" pos="{_f(0, pad_in, 0)}" size="{r:.6g}" group="3"/>
+        <site name="rightEndEffector" pos="0 0 0" size="0.004"/>
+      </body>
+      <body name="leftclaw" pos="{_f(0, CLAW_Y, PAD_Z)}" gravcomp="1">
+        <joint name="l_close" type="slide" axis="0 1 0" range="-0.03 0" limited="true"
+               armature="100" damping="1000"/>
+        <inertial pos="0 0 0" mass="{FINGER_MASS}" diaginertia="1e-4 1e-4 1e-4"/>
+        <geom name="leftpad_geom" type="box" pos="{_f(0, -pad_in, 0)}" size="{_f(ax, ay, az)}"
+              group="1" rgba="0.2 0.2 0.9 1"/>
+        <geom name="leftpad_col" type="sphere" pos="{_f(0, -pad_in, 0)}" size="{r:.6g}" group="3"/>
+        <site name="leftEndEffector" pos="0 0 0" size="0.004"/>
+      </body>
+    </body>
+    <body name="peg" pos="0 0 0">
+      <joint name="peg_x" type="slide" axis="1 0 0" range="{_f(*peg_x)}" limited="true"
+             damping="0.005" solimplimit="{wall_imp}"/>
+      <joint name="peg_y" type="slide" axis="0 1 0" range="{_f(*peg_y)}" limited="true"
+             damping="0.005" solimplimit="{wall_imp}"/>
+      <joint name="peg_z" type="slide" axis="0 0 1" damping="0.005"/>
+      <inertial pos="0 0 0" mass="0.1" diaginertia="1e5 1e5 1e5"/>
+      <geom name="peg_geom" type="box" size="{_f(px, py, pz)}" group="1" rgba="0.3 1 0.3 1"/>
+      <geom name="peg_table_col" type="sphere" size="{pz:.6g}" group="3"/>
+      <geom name="peg_pad_col" type="box" size="{_f(*coll)}" group="3"/>
+      <site name="pegHead" pos="{_f(*PEG_HEAD)}" size="0.01" rgba="0.8 0 0 1"/>
+      <site name="pegGrasp" pos="{_f(*PEG_GRASP)}" size="0.005" rgba="0.8 0 0 1"/>
+    </body>
+  </worldbody>
+  {contact_xml}
+  <actuator>
+    <position name="act_x" joint="hand_x" kp="{kp_hand:.6g}"/>
+    <position name="act_y" joint="hand_y" kp="{kp_hand:.6g}"/>
+    <position name="act_z" joint="hand_z" kp="{kp_hand:.6g}"/>
+    <position name="r_close" joint="r_close" kp="400" ctrlrange="-1 1" ctrllimited="true"/>
+    <position name="l_close" joint="l_close" kp="400" ctrlrange="-1 1" ctrllimited="true"/>
+  </actuator>
+</mujoco>
+"""
+
+
+# qpos layout: hand x, y, z | r_close | l_close | peg x, y, z
+_HAND = slice(0, 3)
+_R, _L = 3, 4
+_PEG = slice(5, 8)
+
+
+def settled_state(mj_model: mujoco.MjModel, steps: int) -> mujoco.MjData:
+    """Native-MuJoCo rest state: hand at HAND_INIT (target there), fingers open, peg dropped from
+    PEG_INIT onto the table and left to settle for `steps` physics steps; velocities zeroed."""
+    d = mujoco.MjData(mj_model)
+    d.qpos[_HAND] = HAND_INIT
+    d.qpos[_PEG] = PEG_INIT
+    d.ctrl[:] = (*HAND_INIT, -1.0, 1.0)
+    mujoco.mj_forward(mj_model, d)
+    for _ in range(steps):
+        mujoco.mj_step(mj_model, d)
+    d.qvel[:] = 0.0
+    d.qacc_warmstart[:] = 0.0
+    d.time = 0.0
+    mujoco.mj_forward(mj_model, d)
+    return d
+
+
+def observe(qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """qpos: [8] → (raw obs [7], achieved goal = pegHead [3]); exact for the slide joints."""
+    hand = qpos[_HAND]
+    gap = 2.0 * CLAW_Y - qpos[_R] + qpos[_L]  # the end-effector sites differ in y only
+    opening = jnp.clip(jnp.abs(gap) / 0.1, 0.0, 1.0)
+    head = qpos[_PEG] + jnp.asarray(PEG_HEAD, qpos.dtype)
+    return jnp.concatenate([hand, opening[None], head]), head
+
+
+def observe_np(qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy twin of `observe`: qpos [8] → (raw obs [7], pegHead [3])."""
+    gap = 2.0 * CLAW_Y - qpos[_R] + qpos[_L]
+    head = qpos[_PEG] + np.asarray(PEG_HEAD)
+    opening = np.clip(abs(gap) / 0.1, 0.0, 1.0)
+    return np.concatenate([qpos[_HAND], [opening], head]), head
+
+
+class SawyerPegEnv(base.GoalEnv):
+    """A Sawyer peg task as a `GoalEnv`; build with `envs_mjx.make("SawyerPegPush", **overrides)`
+    or `envs_mjx.make("SawyerPegPickPlace", **overrides)`."""
+
+    def __init__(self, name: str, config: SawyerPegConfig = SawyerPegConfig()):
+        if name not in TASKS:
+            raise ValueError(f"unknown Sawyer peg task {name!r}; known: {', '.join(TASKS)}")
+        self.name = name
+        self.config = config
+        self.spec = base.GoalEnvSpec(
+            name=name,
+            obs_size=7,
+            action_size=4,
+            goal_size=3,
+            horizon=config.horizon,
+            success_radius=config.success_radius,
+            final_goal=TASKS[name].final_goal,
+            goal_low=GOAL_LOW,
+            goal_high=GOAL_HIGH,
+            action_low=(-1.0,) * 4,
+            action_high=(1.0,) * 4,
+        )
+        self.mjcf = build_mjcf(config)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.sys = mjx.put_model(self.mj_model, impl="jax")
+        self.mj_data0 = settled_state(self.mj_model, config.settle_steps)
+        self._data0 = mjx.put_data(self.mj_model, self.mj_data0, impl="jax")
+        self._peg_body = self.mj_model.body("peg").id
+        self._peg_geoms = np.nonzero(self.mj_model.geom_bodyid == self._peg_body)[0]
+        self._peg_sites = np.nonzero(self.mj_model.site_bodyid == self._peg_body)[0]
+        self._mocap_low = jnp.asarray(MOCAP_LOW, jnp.float32)
+        self._mocap_high = jnp.asarray(MOCAP_HIGH, jnp.float32)
+
+    @property
+    def dt(self) -> float:
+        """Seconds per env step."""
+        return float(self.mj_model.opt.timestep) * self.config.frame_skip
+
+    # ---- native-MuJoCo twin (for checks and prototyping; not jittable) ------------------------
+    def native_data(self, qpos: np.ndarray | None = None) -> mujoco.MjData:
+        """A native MjData at the settled rest state, optionally with `qpos` [8] (e.g. of an MJX
+        reset state), hand target = hand position, velocities zero."""
+        d = mujoco.MjData(self.mj_model)
+        mujoco.mj_copyData(d, self.mj_model, self.mj_data0)
+        if qpos is not None:
+            d.qpos[:] = np.asarray(qpos, np.float64)
+            mujoco.mj_forward(self.mj_model, d)
+        return d
+
+    def native_step(self, d: mujoco.MjData, action: np.ndarray) -> np.ndarray:
+        """One env step on native MuJoCo data (in place), the same law as `_step_physics`.
+        action: [4] → raw obs [7]."""
+        a = np.clip(np.nan_to_num(np.asarray(action, np.float64)), -1.0, 1.0)
+        d.ctrl[:3] = np.clip(d.ctrl[:3] + 0.01 * a[:3], MOCAP_LOW, MOCAP_HIGH)
+        d.ctrl[3:5] = (a[3], -a[3])
+        for _ in range(self.config.frame_skip):
+            mujoco.mj_step(self.mj_model, d)
+        return observe_np(d.qpos)[0]
+
+    # ---- physics ----------------------------------------------------------------------------
+    def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
+        s = self.config.peg_noise
+        dxy = jax.random.uniform(rng, (2,), jnp.float32, -s, s)
+        shift = jnp.concatenate([dxy, jnp.zeros((1,), jnp.float32)])
+        d = self._data0
+        qpos = d.qpos.at[_PEG].add(shift)
+        # Kinematic fields of the (rigidly translated) peg moved too, so the state is consistent
+        # for anyone reading it before the first step (step recomputes them from qpos anyway).
+        d = d.replace(
+            qpos=qpos,
+            xpos=d.xpos.at[self._peg_body].add(shift),
+            xipos=d.xipos.at[self._peg_body].add(shift),
+            geom_xpos=d.geom_xpos.at[self._peg_geoms].add(shift[None, :]),
+            site_xpos=d.site_xpos.at[self._peg_sites].add(shift[None, :]),
+        )
+        raw, ag = observe(qpos)
+        return d, raw, ag
+
+    def _step_physics(self, d: Any, action: jax.Array) -> tuple[Any, jax.Array, jax.Array]:
+        target = jnp.clip(d.ctrl[:3] + 0.01 * action[:3], self._mocap_low, self._mocap_high)
+        ctrl = jnp.concatenate([target, action[3:4], -action[3:4]])
+        d = d.replace(ctrl=ctrl)
+
+        def body(_, d):
+            return mjx.step(self.sys, d)
+
+        d = jax.lax.fori_loop(0, self.config.frame_skip, body, d)
+        raw, ag = observe(d.qpos)
+        return d, raw, ag
+
+
+def _factory(name: str):
+    fields = {f.name for f in dataclasses.fields(SawyerPegConfig)}
+
+    def make(**overrides: Any) -> SawyerPegEnv:
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise ValueError(
+                f"{name}: unknown config keys {unknown}; valid keys: {', '.join(sorted(fields))}"
+            )
+        return SawyerPegEnv(name, SawyerPegConfig(**overrides))
+
+    return make
+
+
+for _name in TASKS:
+    base.register(_name, _factory(_name))
