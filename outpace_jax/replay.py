@@ -44,6 +44,7 @@ __all__ = [
     "nbytes",
     "num_transitions",
     "first_success",
+    "sample_achieved",
 ]
 
 
@@ -170,6 +171,23 @@ def num_transitions(buf: ReplayBuffer) -> jax.Array:
     return jnp.sum(jnp.maximum(buf.end - buf.start, 0))
 
 
+def _draw(buf: ReplayBuffer, rng: jax.Array, n: int):
+    """(episode [n], t [n], total []): uniform over valid transitions (0s when empty)."""
+    counts = jnp.maximum(buf.end - buf.start, 0)
+    cum = jnp.cumsum(counts)
+    total = cum[-1]
+    u = jax.random.randint(rng, (n,), 0, jnp.maximum(total, 1), dtype=jnp.int32)
+    ep = jnp.minimum(jnp.searchsorted(cum, u, side="right"), buf.capacity - 1).astype(jnp.int32)
+    t = buf.start[ep] + (u - (cum[ep] - counts[ep]))
+    return ep, jnp.clip(t, 0, buf.horizon - 1), total
+
+
+def sample_achieved(buf: ReplayBuffer, rng: jax.Array, n: int) -> jax.Array:
+    """n achieved goals ag[t] of valid transitions, uniform over them: [n, G] (zeros if empty)."""
+    ep, t, _ = _draw(buf, rng, n)
+    return buf.ag[ep, t]
+
+
 def sample(buf: ReplayBuffer, rng: jax.Array, batch_size: int, future_p: float = 0.8, *,
            success_radius: float) -> Sample:
     """B transitions uniform over the valid ones, HER-relabelled ('future', prob future_p).
@@ -178,15 +196,9 @@ def sample(buf: ReplayBuffer, rng: jax.Array, batch_size: int, future_p: float =
     """
     if batch_size < 1:
         raise ValueError(f"batch_size={batch_size} must be >= 1")
-    c, t_max = buf.capacity, buf.horizon
+    t_max = buf.horizon
     k_idx, k_fut, k_rel = jax.random.split(rng, 3)
-    counts = jnp.maximum(buf.end - buf.start, 0)
-    cum = jnp.cumsum(counts)
-    total = cum[-1]
-    u = jax.random.randint(k_idx, (batch_size,), 0, jnp.maximum(total, 1), dtype=jnp.int32)
-    ep = jnp.minimum(jnp.searchsorted(cum, u, side="right"), c - 1).astype(jnp.int32)
-    t = buf.start[ep] + (u - (cum[ep] - counts[ep]))
-    t = jnp.clip(t, 0, t_max - 1)
+    ep, t, total = _draw(buf, k_idx, batch_size)
     end = jnp.maximum(buf.end[ep], t + 1)
     t_fut = jax.random.randint(k_fut, (batch_size,), t + 1, end + 1, dtype=jnp.int32)
     t_fut = jnp.minimum(t_fut, t_max)

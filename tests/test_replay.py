@@ -174,3 +174,12 @@ def test_memory_formula_matches_allocation():
     assert got == replay.nbytes(7, 5, 4, 3, 2)
     # the reference 3M-transition point-maze main buffer
     assert replay.nbytes(30_000, 100, 6, 2, 2) == 145_200_008
+
+
+def test_sample_achieved(filled):
+    buf, _ = filled
+    ag = np.asarray(replay.sample_achieved(buf, jax.random.PRNGKey(3), 4000))
+    ids, t = ag[:, 0].astype(int) - 10, ag[:, 1].astype(int)
+    for e, tt in zip(ids.tolist(), t.tolist(), strict=True):
+        assert RANGES[e][0] <= tt < RANGES[e][1]
+    assert len(set(zip(ids.tolist(), t.tolist(), strict=True))) == sum(b - a for a, b in RANGES)
