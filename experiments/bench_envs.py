@@ -1,0 +1,124 @@
+"""Env throughput: env steps/s of the full vmapped `GoalEnv.step` under `lax.scan`.
+
+    python -m experiments.bench_envs                       # point mazes, 4096/32768/131072 envs
+    python -m experiments.bench_envs --quick               # CPU smoke run (tiny sizes)
+    python -m experiments.bench_envs --envs PointUMaze,AntUMaze --batch 131072 --steps 200
+
+For each env and batch size: one jitted program resets the batch and scans `--steps` env steps
+with uniform random actions inside the action box, drawn inside the scan. Reported: compile
+time (lower + compile, no execution) and the best of `--repeats` timed executions
+(block_until_ready), as env steps/s = batch·steps / seconds. Any registered env name works.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+
+import envs_mjx
+
+DEFAULT_ENVS = ("PointUMaze", "PointNMaze", "PointSpiralMaze")
+
+
+def make_program(env: envs_mjx.GoalEnv, batch: int, steps: int):
+    """→ jitted f(key) -> (final State, sum of successes): reset `batch` envs, then `steps`
+    random steps. The success sum is returned so nothing is dead code."""
+    low, high = env.action_low, env.action_high
+
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
+
+        def body(state, k):
+            a = jax.random.uniform(
+                k, (batch, env.action_size), minval=low[None], maxval=high[None]
+            )
+            state = jax.vmap(env.step)(state, a)
+            return state, jnp.sum(state.info["success"])
+
+        state, succ = jax.lax.scan(body, state, jax.random.split(k_act, steps))
+        return state, jnp.sum(succ)
+
+    return jax.jit(run)
+
+
+def bench_one(name: str, batch: int, steps: int, repeats: int) -> dict:
+    env = envs_mjx.make(name)
+    fn = make_program(env, batch, steps)
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    compiled = fn.lower(key).compile()
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        out = compiled(jax.random.key(r + 1))
+        jax.block_until_ready(out)
+        best = min(best, time.perf_counter() - t0)
+    return {
+        "env": name,
+        "batch": batch,
+        "steps": steps,
+        "compile_s": round(compile_s, 2),
+        "run_s": round(best, 4),
+        "steps_per_s": batch * steps / best,
+        "device": str(jax.devices()[0].platform),
+    }
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--envs", default=",".join(DEFAULT_ENVS), help="comma-separated env names")
+    p.add_argument("--batch", default="4096,32768,131072", help="comma-separated batch sizes")
+    p.add_argument("--steps", type=int, default=1000, help="env steps per timed run")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs; the best counts")
+    p.add_argument("--csv", default="build/bench_envs.csv", help="CSV output path")
+    p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    args = p.parse_args(argv)
+
+    names = [n.strip() for n in args.envs.split(",") if n.strip()]
+    unknown = [n for n in names if n not in envs_mjx.names()]
+    if unknown:
+        p.error(f"unknown envs {unknown}; known: {', '.join(envs_mjx.names())}")
+    try:
+        batches = [int(b) for b in args.batch.split(",") if b.strip()]
+    except ValueError:
+        p.error(f"--batch {args.batch!r} must be comma-separated integers")
+    if not batches or min(batches) < 1 or args.steps < 1 or args.repeats < 1:
+        p.error("batch sizes, --steps and --repeats must be ≥ 1")
+    steps, repeats = args.steps, args.repeats
+    if args.quick:
+        batches, steps, repeats = [min(b, 64) for b in batches[:1]], min(steps, 20), 2
+
+    print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
+    rows = []
+    header = f"{'env':<20} {'batch':>8} {'steps':>6} {'compile_s':>10} {'steps/s':>14}"
+    print(header)
+    print("-" * len(header))
+    for name in names:
+        for b in batches:
+            row = bench_one(name, b, steps, repeats)
+            rows.append(row)
+            print(
+                f"{row['env']:<20} {row['batch']:>8} {row['steps']:>6} "
+                f"{row['compile_s']:>10.2f} {row['steps_per_s']:>14,.0f}",
+                flush=True,
+            )
+    if args.csv:
+        os.makedirs(os.path.dirname(args.csv) or ".", exist_ok=True)
+        with open(args.csv, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {args.csv}")
+    return rows
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
