@@ -23,9 +23,10 @@ Two implementations of ``predict`` compute the same function:
   ``z'_l = h'_{l−1} W_l + b_l − α Σ_i a_i (p_1,i − y_i)(h'_{l−1}·h_{l−1,i} + 1) u_{l,i}``.
   ``h_{l−1,i}`` and ``u_{l,i}`` of every pool point are computed once and shared by all queries;
   each query adds its own term (its own activations, weight 1/32, label c). The per-query work
-  is then dense matmuls against the pool (``pool_mode="dense"``: a [Q, M] matrix of summed
-  normalised weights, exact for repeated indices) or gathers of the 63 rows
-  (``pool_mode="gather"``).
+  is then dense matmuls against the pool (``pool_mode="dense"``: dots with all M pool rows, and
+  a scatter-added [Q, M] coefficient matrix times the pool, exact for repeated indices) or
+  gathers of the 63 rows (``"gather"``: batched matmuls on the gathered rows; ``"fused"``:
+  multiply + reduce, which XLA can fuse with the gather so the rows are not written out).
 
 Inputs are multiplied by ``config.input_scale`` first; distances are measured in that scaled
 space (the reference feeds scaled goals to meta-NML, so its distances are scaled too).
@@ -46,6 +47,7 @@ Curriculum helpers (paper Eq. 6, 7, 11): ``eta_ucert``, ``eta_guidance``, ``curr
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -81,7 +83,8 @@ class CNMLConfig:
     meta_lr: float = 1e-3
     input_scale: float = 1.0
     impl: Literal["auto", "fast", "naive"] = "auto"
-    pool_mode: Literal["auto", "dense", "gather"] = "auto"
+    pool_mode: Literal["auto", "dense", "gather", "fused"] = "auto"
+    precision: str | None = None  # jax.default_matmul_precision while tracing; None: ambient
     chunk_size: int = 64
     fast_chunk_size: int = 2048
 
@@ -97,8 +100,8 @@ class CNMLConfig:
             raise ValueError(f"tasks_per_step must be >= 1, got {self.tasks_per_step}")
         if self.impl not in ("auto", "fast", "naive"):
             raise ValueError(f"impl must be 'auto', 'fast' or 'naive', got {self.impl!r}")
-        if self.pool_mode not in ("auto", "dense", "gather"):
-            raise ValueError(f"pool_mode must be 'auto', 'dense' or 'gather', "
+        if self.pool_mode not in ("auto", "dense", "gather", "fused"):
+            raise ValueError(f"pool_mode must be 'auto', 'dense', 'gather' or 'fused', "
                              f"got {self.pool_mode!r}")
         if self.chunk_size < 1 or self.fast_chunk_size < 1:
             raise ValueError(
@@ -186,6 +189,13 @@ def _dist_weights(x: jnp.ndarray, q: jnp.ndarray, config: CNMLConfig) -> jnp.nda
     """exp(−dist_scale ‖x − q‖) for x [..., B, D], q [..., D] → [..., B]."""
     d = jnp.sqrt(jnp.sum(jnp.square(x - q[..., None, :]), axis=-1))
     return jnp.exp(-config.dist_scale * d)
+
+
+def _precision(config: CNMLConfig):
+    """Context manager applying ``config.precision`` to the matmuls traced inside it."""
+    if config.precision is None:
+        return contextlib.nullcontext()
+    return jax.default_matmul_precision(config.precision)
 
 
 def _check_dim(params: Params, x: jnp.ndarray, name: str) -> None:
@@ -303,7 +313,8 @@ def meta_train_step(state: CNMLState, data: MetaNMLData, rng: jax.Array,
     k_task, k_lab, k_rest = jax.random.split(rng, 3)
     qx, _ = _sample_balanced(k_task, data, config.tasks_per_step, config.input_scale)
     qy = jax.random.bernoulli(k_lab, 0.5, (config.tasks_per_step,)).astype(jnp.int32)
-    return _train_on_tasks(state, data, qx, qy, k_rest, config)
+    with _precision(config):
+        return _train_on_tasks(state, data, qx, qy, k_rest, config)
 
 
 def meta_train_epoch(state: CNMLState, data: MetaNMLData, rng: jax.Array,
@@ -337,7 +348,8 @@ def meta_train_epoch(state: CNMLState, data: MetaNMLData, rng: jax.Array,
         x, y, k = inp
         return _train_on_tasks(s, data, x, y, k, config)
 
-    state, metrics = jax.lax.scan(body, state, (xs, ys, keys))
+    with _precision(config):
+        state, metrics = jax.lax.scan(body, state, (xs, ys, keys))
     return state, jax.tree.map(jnp.mean, metrics)
 
 
@@ -422,72 +434,77 @@ def _forward_trace(params: Params, x: jnp.ndarray):
     return hs, us[::-1], p1
 
 
+def _pool_dot(h: jnp.ndarray, pool: jnp.ndarray, idx: jnp.ndarray, mode: str) -> jnp.ndarray:
+    """h [C, L, d] · pool[idx] → [C, L, K] for pool [M, d], idx [C, K]."""
+    if mode == "dense":
+        full = h @ pool.T  # [C, L, M]
+        ii = jnp.broadcast_to(idx[:, None, :], (*h.shape[:2], idx.shape[1]))
+        return jnp.take_along_axis(full, ii, axis=2)
+    g = pool[idx]  # [C, K, d]
+    if mode == "gather":
+        return jnp.einsum("cld,ckd->clk", h, g)
+    return jnp.sum(h[:, :, None, :] * g[:, None, :, :], axis=-1)
+
+
+def _pool_combine(coef: jnp.ndarray, pool: jnp.ndarray, idx: jnp.ndarray, mode: str
+                  ) -> jnp.ndarray:
+    """Σ_k coef[c, l, k] pool[idx[c, k]] → [C, L, d] for coef [C, L, K], pool [M, d]."""
+    c, nl, k = coef.shape
+    if mode == "dense":
+        rows = jnp.broadcast_to(jnp.arange(c)[:, None, None], coef.shape)
+        labs = jnp.broadcast_to(jnp.arange(nl)[None, :, None], coef.shape)
+        cols = jnp.broadcast_to(idx[:, None, :], coef.shape)
+        # Scatter-add, so repeated indices (sampling with replacement) add up.
+        full = jnp.zeros((c, nl, pool.shape[0]), coef.dtype).at[rows, labs, cols].add(coef)
+        return full @ pool
+    g = pool[idx]  # [C, K, d]
+    if mode == "gather":
+        return jnp.einsum("clk,ckd->cld", coef, g)
+    return jnp.sum(coef[..., None] * g[:, None, :, :], axis=2)
+
+
 def _predict_fast(params: Params, q: jnp.ndarray, cx: jnp.ndarray, cy: jnp.ndarray,
                   idx: jnp.ndarray, config: CNMLConfig, pool_mode: str) -> jnp.ndarray:
-    """Low-rank form of ``_predict_naive`` (see module docstring). Same arguments."""
+    """Low-rank form of ``_predict_naive`` (see module docstring). Same arguments.
+
+    With g_i = a_i (p_1,i − y_i) and u_{l,i} the unadapted backprop of (−1, 1), for each query
+    and label c: z'_l = h'_{l−1} W_l + b_l − α [Σ_ctx g_i (h'_{l−1}·h_{l−1,i} + 1) u_{l,i}
+    + a_q (p_1(q) − c)(h'_{l−1}·h_{l−1}(q) + 1) u_l(q)], h'_0 = q.
+    """
     lr = config.inner_lr
     n_layers = len(params)
-    m = cx.shape[0]
+    sign = jnp.array([-1.0, 1.0], jnp.float32)
     # Shared by every query: the pool's activations and (p_1 − y)-scaled backprop signals.
     pool_h, pool_u, pool_p1 = _forward_trace(params, cx)
     pool_s = pool_p1 - cy.astype(jnp.float32)  # [M]
     pool_su = [pool_s[:, None] * u for u in pool_u[:-1]]  # hidden layers: [M, d_l]
-    # Last layer: u_L ≡ (−1, 1), so its context sum collapses to one vector per query.
 
     def chunk(qc, ic):
-        nq = qc.shape[0]
         qh, qu, qp1 = _forward_trace(params, qc)
         wc = _dist_weights(cx[ic], qc, config)  # [C, K]
         denom = config.query_weight + jnp.sum(wc, axis=1)
         a_ctx = wc / denom[:, None]  # [C, K]
         a_q = config.query_weight / denom  # [C]
         g_q = a_q[:, None] * (qp1[:, None] - jnp.arange(2, dtype=jnp.float32)[None, :])  # [C, 2]
-        if pool_mode == "dense":
-            rows = jnp.broadcast_to(jnp.arange(nq)[:, None], ic.shape)
-            amat = jnp.zeros((nq, m), jnp.float32).at[rows, ic].add(a_ctx)  # [C, M]
-            amat_s = amat * pool_s[None, :]
-        else:
-            a_ctx_s = a_ctx * pool_s[ic]  # [C, K]
+        a_s = a_ctx * pool_s[ic]  # [C, K] = g_i of the context points
 
-        hp = jnp.broadcast_to(qc[:, None, :], (nq, 2, qc.shape[1]))  # h'_0 [C, 2, D]
+        hp = qc[:, None, :]  # h'_0, the same for both labels: [C, 1, D]
         for layer in range(n_layers):
             w, b = params[layer]
-            hpool = pool_h[layer]  # [M, d_in]
             own = g_q * (jnp.sum(hp * qh[layer][:, None, :], -1) + 1.0)  # [C, 2]
             if layer == n_layers - 1:
-                # Logit direction only: Σ_i a_i s_i (h'·h_i + 1).
-                if pool_mode == "dense":
-                    v = amat_s @ hpool  # [C, d_in]
-                    ctx = jnp.sum(hp * v[:, None, :], -1) + jnp.sum(amat_s, 1)[:, None]
-                else:
-                    dots = jnp.einsum("qcd,qkd->qck", hp, hpool[ic])
-                    ctx = jnp.sum(a_ctx_s[:, None, :] * (dots + 1.0), -1)
-                corr = (ctx + own)[..., None] * jnp.array([-1.0, 1.0], jnp.float32)[None, None, :]
-                z = _dense(hp, w, b) - lr * corr
+                # u_L ≡ (−1, 1): the context sum is h'·v + Σ g_i with v = Σ g_i h_{L−1,i}.
+                v = _pool_combine(a_s[:, None, :], pool_h[layer], ic, pool_mode)  # [C, 1, d]
+                ctx = jnp.sum(hp * v, -1) + jnp.sum(a_s, 1)[:, None]  # [C, 2]
+                corr = (ctx + own)[..., None] * sign[None, None, :]
+                hp = _dense(hp, w, b) - lr * corr
             else:
-                su = pool_su[layer]  # [M, d_out]
-                if layer == 0:
-                    # h'_0 = q for both labels: one label-free context term.
-                    hq = qc
-                    if pool_mode == "dense":
-                        coef = amat * (hq @ hpool.T + 1.0)  # [C, M]
-                        ctx = coef @ su  # [C, d_out]
-                    else:
-                        dots = jnp.einsum("qd,qkd->qk", hq, hpool[ic])
-                        ctx = jnp.einsum("qk,qkd->qd", a_ctx * (dots + 1.0), su[ic])
-                    ctx = ctx[:, None, :]
-                else:
-                    if pool_mode == "dense":
-                        coef = amat[:, None, :] * (hp @ hpool.T + 1.0)  # [C, 2, M]
-                        ctx = coef @ su  # [C, 2, d_out]
-                    else:
-                        dots = jnp.einsum("qcd,qkd->qck", hp, hpool[ic])
-                        ctx = jnp.einsum("qck,qkd->qcd", a_ctx[:, None, :] * (dots + 1.0),
-                                         su[ic])
+                dots = _pool_dot(hp, pool_h[layer], ic, pool_mode)  # [C, 1 or 2, K]
+                coef = a_ctx[:, None, :] * (dots + 1.0)
+                ctx = _pool_combine(coef, pool_su[layer], ic, pool_mode)  # [C, 1 or 2, d]
                 corr = ctx + own[..., None] * qu[layer][:, None, :]
-                z = jax.nn.relu(_dense(hp, w, b) - lr * corr)
-            hp = z
-        d = hp[..., 1] - hp[..., 0]  # [C, 2] adapted logit differences
+                hp = jax.nn.relu(_dense(hp, w, b) - lr * corr)  # [C, 2, d]
+        d = hp[..., 1] - hp[..., 0]  # [C, 2] adapted logit differences per label
         # log p_1 of the label-1 model minus log p_0 of the label-0 model.
         return _combine(jax.nn.log_sigmoid(d[:, 1]), jax.nn.log_sigmoid(-d[:, 0]))
 
@@ -495,11 +512,11 @@ def _predict_fast(params: Params, q: jnp.ndarray, cx: jnp.ndarray, cy: jnp.ndarr
 
 
 def resolve_impl(config: CNMLConfig) -> tuple[str, str]:
-    """(impl, pool_mode) that ``predict`` uses on the current default backend."""
+    """(impl, pool_mode) that ``predict`` uses: "auto" → the low-rank path with dense pool
+    matmuls, the fastest combination measured on CPU (see experiments/bench_cnml.py; on CPU
+    "gather" is ~2-10x and "fused" ~40x slower than "dense", naive ~5-40x slower)."""
     impl = "fast" if config.impl == "auto" else config.impl
-    pool = config.pool_mode
-    if pool == "auto":
-        pool = "dense" if jax.default_backend() in ("gpu", "cuda", "rocm", "tpu") else "gather"
+    pool = "dense" if config.pool_mode == "auto" else config.pool_mode
     return impl, pool
 
 
@@ -534,9 +551,10 @@ def predict(params: Params, queries: jnp.ndarray, context: Sequence[jnp.ndarray]
     cx = jnp.asarray(cx, jnp.float32) * s
     cy = jnp.asarray(cy, jnp.int32)
     impl, pool = resolve_impl(config)
-    if impl == "naive":
-        return _predict_naive(params, q, cx, cy, context_idx, config)
-    return _predict_fast(params, q, cx, cy, context_idx, config, pool)
+    with _precision(config):
+        if impl == "naive":
+            return _predict_naive(params, q, cx, cy, context_idx, config)
+        return _predict_fast(params, q, cx, cy, context_idx, config, pool)
 
 
 # --------------------------------------------------------------------------------------------

@@ -106,7 +106,8 @@ def test_fast_equals_naive_equals_loop(case):
                           chunk_size=ch, fast_chunk_size=fch)
     idx = cnml.sample_context_indices(jax.random.PRNGKey(3), nq, cx.shape[0], k)
     outs = {}
-    for impl, pool in (("naive", "dense"), ("fast", "dense"), ("fast", "gather")):
+    for impl, pool in (("naive", "dense"), ("fast", "dense"), ("fast", "gather"),
+                       ("fast", "fused")):
         c = dataclasses.replace(cfg, impl=impl, pool_mode=pool)
         outs[impl, pool] = np.asarray(cnml.predict(params, jnp.asarray(q), (cx, cy), None, c,
                                                    context_idx=idx))
@@ -120,6 +121,7 @@ def test_fast_equals_naive_equals_loop(case):
         np.testing.assert_allclose(val, ref, atol=2e-5, err_msg=str(key))
     np.testing.assert_allclose(outs["fast", "dense"], outs["naive", "dense"], atol=1e-5)
     np.testing.assert_allclose(outs["fast", "gather"], outs["naive", "dense"], atol=1e-5)
+    np.testing.assert_allclose(outs["fast", "fused"], outs["naive", "dense"], atol=1e-5)
 
 
 def test_fast_equals_naive_random_sampling_and_shared_pool():
@@ -137,7 +139,7 @@ def test_fast_equals_naive_random_sampling_and_shared_pool():
     shared = jnp.arange(63, dtype=jnp.int32)
     naive_s = f("naive", "dense", context_idx=shared)
     np.testing.assert_allclose(f("fast", "dense", context_idx=shared), naive_s, atol=1e-5)
-    np.testing.assert_allclose(f("fast", "gather", context_idx=shared), naive_s, atol=1e-5)
+    np.testing.assert_allclose(f("fast", "fused", context_idx=shared), naive_s, atol=1e-5)
     # Same seed → same numbers; another seed → other context → other numbers.
     np.testing.assert_array_equal(f("fast", "dense"), f("fast", "dense"))
     other = np.asarray(cnml.predict(params, jnp.asarray(q), (cx, cy), jax.random.PRNGKey(6),

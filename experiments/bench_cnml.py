@@ -1,0 +1,294 @@
+"""Benchmark meta-NML: ``predict`` (naive vmap vs low-rank fast, every pool mode and matmul
+precision), one meta-train epoch, and a PyTorch baseline of the same math in the same process.
+
+    python experiments/bench_cnml.py                      # GPU: Q ∈ {2600, 10000, 100000}, H 2048
+    python experiments/bench_cnml.py --quick              # CPU smoke run, tiny sizes
+    python experiments/bench_cnml.py --csv build/bench_cnml.csv
+
+Every implementation gets the same parameters, pool, queries and per-query context indices, so
+outputs are compared elementwise: ``diff_ref`` is max |p − p_ref| against the naive JAX path at
+``highest`` (true float32) matmul precision, ``diff_torch`` against the PyTorch float32 loop
+(TF32 off) or, past its size limit, the PyTorch ``torch.func.vmap`` version.
+
+The PyTorch rows are optional (skipped with a message when ``import torch`` fails):
+``torch-loop`` is the reference's shape — a Python loop over queries, per label autograd of the
+weighted inner loss, an SGD step, a forward at the query — and ``torch-vmap`` is the same
+function under ``torch.func.vmap(grad(...))``, chunked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from outpace_jax import cnml  # noqa: E402
+
+PRECISIONS = ("highest", "TF32_TF32_F32_X3", "BF16_BF16_F32_X6", "default")
+
+
+def _time(fn, repeats: int) -> tuple[float, object]:
+    """Median wall seconds of fn() over repeats (after one warm-up call), and its last output."""
+    out = jax.block_until_ready(fn())
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), out
+
+
+# --------------------------------------------------------------------------------------------
+# PyTorch baseline (same math; imported lazily)
+
+
+def torch_predict(params, q, cx, cy, idx, cfg: cnml.CNMLConfig, mode: str, chunk: int = 128,
+                  device: str | None = None):
+    """p [Q] (numpy) with PyTorch float32 (TF32 off). mode: 'loop' or 'vmap'."""
+    import torch
+    from torch.func import grad, vmap
+
+    torch.backends.cuda.matmul.allow_tf32 = False
+    torch.backends.cudnn.allow_tf32 = False
+    dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    ps = [(torch.tensor(np.asarray(w), device=dev), torch.tensor(np.asarray(b), device=dev))
+          for w, b in params]
+    s = cfg.input_scale
+    tq = torch.tensor(np.asarray(q) * s, dtype=torch.float32, device=dev)
+    tcx = torch.tensor(np.asarray(cx) * s, dtype=torch.float32, device=dev)
+    tcy = torch.tensor(np.asarray(cy), dtype=torch.float32, device=dev)
+    tidx = torch.tensor(np.asarray(idx), dtype=torch.long, device=dev)
+    qw = torch.full((1,), cfg.query_weight, device=dev)
+    lr, ds = cfg.inner_lr, cfg.dist_scale
+
+    def fwd(p, x):
+        h = x
+        for i, (w, b) in enumerate(p):
+            h = h @ w + b
+            if i < len(p) - 1:
+                h = torch.relu(h)
+        return h
+
+    def loss(p, x, y1, wts):  # y1: float labels in {0, 1}
+        logp = torch.log_softmax(fwd(p, x), -1)
+        ce = -(logp[:, 0] * (1 - y1) + logp[:, 1] * y1)
+        return (wts * ce).sum() / wts.sum()
+
+    def one(p, qi, xc, yc, label):  # → log p_label of the adapted net at qi
+        x = torch.cat([qi[None], xc])
+        y1 = torch.cat([label[None], yc])
+        wts = torch.cat([qw, torch.exp(-ds * torch.linalg.norm(xc - qi[None], dim=1))])
+        g = grad(loss)(p, x, y1, wts)
+        new = [(w - lr * gw, b - lr * gb) for (w, b), (gw, gb) in zip(p, g, strict=True)]
+        logp = torch.log_softmax(fwd(new, qi[None]), -1)[0]
+        return logp[0] * (1 - label) + logp[1] * label
+
+    out = []
+    with torch.no_grad():
+        if mode == "loop":
+            flat = [t for wb in ps for t in wb]
+            for i in range(tq.shape[0]):
+                qi, xc, yc = tq[i], tcx[tidx[i]], tcy[tidx[i]]
+                lps = []
+                for c in (0.0, 1.0):
+                    label = torch.tensor(c, device=dev)
+                    with torch.enable_grad():
+                        leaves = [t.detach().requires_grad_() for t in flat]
+                        p = [(leaves[2 * j], leaves[2 * j + 1]) for j in range(len(ps))]
+                        x = torch.cat([qi[None], xc])
+                        y1 = torch.cat([label[None], yc])
+                        wts = torch.cat([qw, torch.exp(-ds * torch.linalg.norm(xc - qi[None],
+                                                                              dim=1))])
+                        gs = torch.autograd.grad(loss(p, x, y1, wts), leaves)
+                    new = [(flat[2 * j] - lr * gs[2 * j], flat[2 * j + 1] - lr * gs[2 * j + 1])
+                           for j in range(len(ps))]
+                    lp = torch.log_softmax(fwd(new, qi[None]), -1)[0]
+                    lps.append(lp[int(c)])
+                out.append(torch.sigmoid(lps[1] - lps[0]))
+            res = torch.stack(out)
+        else:
+            labels = torch.tensor([0.0, 1.0], device=dev)
+            f = vmap(vmap(one, in_dims=(None, None, None, None, 0)),
+                     in_dims=(None, 0, 0, 0, None))
+            for i in range(0, tq.shape[0], chunk):
+                sl = slice(i, i + chunk)
+                lp = f(ps, tq[sl], tcx[tidx[sl]], tcy[tidx[sl]], labels)  # [C, 2]
+                out.append(torch.sigmoid(lp[:, 1] - lp[:, 0]))
+            res = torch.cat(out)
+        if dev == "cuda":
+            torch.cuda.synchronize()
+    return res.cpu().numpy()
+
+
+def _torch_time(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - t0, out
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--queries", default="2600,10000,100000")
+    ap.add_argument("--hidden", type=int, default=2048)
+    ap.add_argument("--pool", type=int, default=2048, help="finetune pool size M")
+    ap.add_argument("--precisions", default=",".join(PRECISIONS))
+    ap.add_argument("--impls", default="naive,fast-dense,fast-gather,fast-fused")
+    ap.add_argument("--naive-chunk", type=int, default=64)
+    ap.add_argument("--fast-chunk", type=int, default=4096)
+    ap.add_argument("--naive-max-q", type=int, default=100_000)
+    ap.add_argument("--torch-loop-max-q", type=int, default=2600)
+    ap.add_argument("--torch-vmap-max-q", type=int, default=10_000)
+    ap.add_argument("--torch-chunk", type=int, default=128)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-torch", action="store_true")
+    ap.add_argument("--no-train", action="store_true")
+    ap.add_argument("--csv", default=None)
+    ap.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    args = ap.parse_args(argv)
+
+    if args.quick:
+        args.hidden, args.pool, args.repeats = 64, 128, 2
+        args.queries = "260,1000"
+        args.precisions = "highest,default"
+        args.naive_chunk, args.fast_chunk = 32, 512
+        args.torch_loop_max_q, args.torch_vmap_max_q = 260, 1000
+        n_outer, n_points = 63, 64
+    else:
+        n_outer, n_points = 1023, 512
+    qs = [int(x) for x in args.queries.split(",")]
+    precisions = args.precisions.split(",")
+    impls = args.impls.split(",")
+    dim = 2
+    device = f"{jax.default_backend()}:{jax.devices()[0].device_kind}"
+    print(f"device {device}  hidden {args.hidden}  pool {args.pool}  jax {jax.__version__}")
+
+    have_torch = False
+    if not args.no_torch:
+        try:
+            import torch
+
+            have_torch = True
+            print(f"torch {torch.__version__} cuda={torch.cuda.is_available()}")
+        except ImportError as e:
+            print(f"PyTorch baseline skipped: {e}")
+
+    base = cnml.CNMLConfig(hidden=(args.hidden, args.hidden), chunk_size=args.naive_chunk,
+                           fast_chunk_size=args.fast_chunk, n_outer=n_outer)
+    rng = np.random.default_rng(0)
+    params = cnml.init_params(jax.random.PRNGKey(0), base, dim)
+    # Meta-trained nets are sharper than fresh init; scale so the adaptation is not negligible.
+    params = [(w * 1.5, b) for w, b in params]
+    half = args.pool // 2
+    cx = np.concatenate([rng.normal(size=(half, dim)) * 0.3 + 2.0,
+                         rng.normal(size=(args.pool - half, dim)) * 0.3 - 2.0]).astype(np.float32)
+    cy = np.concatenate([np.ones(half), np.zeros(args.pool - half)]).astype(np.int32)
+    cxj, cyj = jnp.asarray(cx), jnp.asarray(cy)
+
+    rows = []
+
+    def record(kind, impl, prec, q, t, diff_ref=np.nan, diff_torch=np.nan, note=""):
+        row = dict(kind=kind, impl=impl, precision=prec, Q=q, hidden=args.hidden,
+                   time_ms=t * 1e3, per_s=(q / t if t > 0 else np.nan),
+                   diff_ref=diff_ref, diff_torch=diff_torch, device=device, note=note)
+        rows.append(row)
+        print(f"{kind:10s} {impl:12s} {prec:17s} Q={q:>7d}  {t * 1e3:10.2f} ms  "
+              f"{row['per_s']:12.0f}/s  diff_ref={diff_ref:.2e}  diff_torch={diff_torch:.2e}"
+              f"  {note}", flush=True)
+
+    for nq in qs:
+        q = (rng.uniform(-4.0, 4.0, size=(nq, dim))).astype(np.float32)
+        qj = jnp.asarray(q)
+        idx = cnml.sample_context_indices(jax.random.PRNGKey(nq), nq, args.pool, base.n_context)
+        ref = None
+        p_torch = None
+        if have_torch:
+            for mode, lim in (("loop", args.torch_loop_max_q), ("vmap", args.torch_vmap_max_q)):
+                if nq > lim:
+                    print(f"torch-{mode} skipped for Q={nq} (> {lim})")
+                    continue
+                # Warm-up (CUDA context, kernels) on a few queries.
+                torch_predict(params, q[:4], cx, cy, np.asarray(idx[:4]), base, mode,
+                              args.torch_chunk)
+                t, p = _torch_time(lambda mode=mode: torch_predict(
+                    params, q, cx, cy, np.asarray(idx), base, mode, args.torch_chunk))
+                if p_torch is None:
+                    p_torch = p
+                record("predict", f"torch-{mode}", "float32", nq, t,
+                       diff_torch=float(np.max(np.abs(p - p_torch))))
+        for prec in precisions:
+            for impl in impls:
+                if impl == "naive" and nq > args.naive_max_q:
+                    continue
+                name, _, pool = impl.partition("-")
+                cfg = dataclasses.replace(base, impl=name, pool_mode=pool or "dense",
+                                          precision=prec)
+                fn = jax.jit(lambda qj, idx, cfg=cfg: cnml.predict(params, qj, (cxj, cyj), None,
+                                                                   cfg, context_idx=idx))
+                try:
+                    t, p = _time(lambda fn=fn: fn(qj, idx), args.repeats)
+                except Exception as e:  # unsupported precision / out of memory
+                    print(f"{impl} {prec} Q={nq}: failed: {type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:160]}")
+                    continue
+                p = np.asarray(p)
+                if impl == "naive" and prec == "highest":
+                    ref = p
+                dr = float(np.max(np.abs(p - ref))) if ref is not None else np.nan
+                dt = float(np.max(np.abs(p - p_torch))) if p_torch is not None else np.nan
+                record("predict", impl, prec, nq, t, dr, dt)
+
+    if not args.no_train:
+        data = cnml.MetaNMLData(jnp.asarray(cx[:half]), jnp.asarray(cx[half:]))
+        n_tasks = 2 * n_points
+        for prec in ("highest", "TF32_TF32_F32_X3", "default"):
+            if prec not in precisions:
+                continue
+            for so in (True, False):
+                cfg = dataclasses.replace(base, precision=prec, second_order=so)
+                state = cnml.init(jax.random.PRNGKey(1), cfg, dim)
+                ep = jax.jit(lambda s, k, cfg=cfg: cnml.meta_train_epoch(s, data, k, cfg,
+                                                                         n_points=n_points))
+                try:
+                    t, _ = _time(lambda ep=ep, state=state: ep(state, jax.random.PRNGKey(2)),
+                                 max(1, args.repeats // 2))
+                except Exception as e:
+                    print(f"meta-train {prec}: failed: {type(e).__name__}: "
+                          f"{str(e).splitlines()[0][:160]}")
+                    continue
+                record("meta_epoch", "2nd-order" if so else "1st-order", prec, n_tasks, t,
+                       note=f"{n_tasks} tasks, outer {2 * n_outer + 1} pts")
+
+    print("\nratios (same Q, same card):")
+    by = {(r["kind"], r["impl"], r["precision"], r["Q"]): r["time_ms"] for r in rows}
+    for nq in qs:
+        base_keys = [k for k in by if k[0] == "predict" and k[3] == nq]
+        for b in ("torch-loop", "torch-vmap", "naive"):
+            bk = [k for k in base_keys if k[1] == b and k[2] in ("float32", "highest")]
+            if not bk:
+                continue
+            bt = by[bk[0]]
+            for k in base_keys:
+                if k[1].startswith("fast"):
+                    print(f"  Q={nq:>7d}  {b:10s} / {k[1]:12s} [{k[2]}] = {bt / by[k]:8.1f}x")
+    if args.csv:
+        os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
+        with open(args.csv, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {args.csv}")
+
+
+if __name__ == "__main__":
+    main()
