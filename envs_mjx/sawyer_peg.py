@@ -5,67 +5,80 @@ One scene, two final goals. A step (0.0125 s = 5 × 0.0025 s, Euler, Newton) doe
     target ← clip(target + 0.01·a[:3], (−0.5, 0.2, 0.05), (0.5, 1.0, 0.5))   (the "mocap")
     finger ctrl ← (a3, −a3)
 
-Raw observation (7): hand xyz, gripper opening clip(‖right − left pad‖ / 0.1, 0, 1), pegHead xyz;
-the base class appends achieved goal (= pegHead) and goal → 13. Success ‖pegHead − goal‖ ≤ 0.05.
+Raw observation (7): hand xyz, gripper opening clip(‖right − left end-effector‖ / 0.1, 0, 1),
+pegHead xyz; the base class appends achieved goal (= pegHead) and goal → 13 (SPEC's "10" counts
+hand, opening, peg, goal). Success ‖pegHead − goal‖ ≤ 0.05.
 
-The scene keeps the task of the metaworld-v2 reference scene (mocap-welded Sawyer arm, mesh
-gripper, peg box on a table inside retaining walls) while being cheap in MJX: 8 dofs and exactly
-three contact slots (one contact each). Every simplification versus the reference:
+The scene keeps the task of the reference scene (metaworld-v2 Sawyer: mocap-welded 7-dof arm,
+mesh gripper, box peg on a table inside retaining walls) while being cheap in MJX: 8 dofs and
+three contact slots of one contact each. `REFERENCE_PHYSICS` (`contacts="boxes"`: pad boxes vs
+peg box with the reference's condim 4 / solref / solimp, box-on-plane table, default solver)
+keeps the reference's contact geometry; `tests/test_sawyer_peg.py` runs the scripted episodes
+in both (native MuJoCo): pegHead trajectories agree within ≈ 1 mm, first successes to the step.
+Every simplification versus the reference:
 
-- **Arm → hand on three slide joints.** The reference welds a mocap body to the hand of a
-  7-dof arm (weld solref 0.02 1). Here the hand body rides on world-aligned slide joints x, y, z
-  whose position servos track the target (ctrl = target). The weld is a critically damped
-  spring of time constant 0.02 s (≈ ω 50 /s); the servos give the same law, per unit mass:
-  kp = 2500·m, joint damping 100·m (m = 1.1 kg, hand + fingers), gravity compensated
-  (`gravcomp`), so the hand sags 0 instead of ≈ 0.2 mm. The hand orientation is the reference's
-  fixed mocap quat (1, 0, 1, 0) built into the geometry (fingers point down), and it cannot
-  rotate at all (the weld allows tiny rotations). No arm links, no arm collisions.
-- **Hand point.** "hand xyz" is the servoed hand point (the reference's mocap-welded hand body).
-  The pads (world half-extents x 0.015, y 0.003, z 0.045, i.e. the reference box
-  0.045×0.003×0.015 turned by the mocap quat) hang with centres 0.005 below it, so at the lowest
-  target z = 0.05 their bottoms touch the table top (z = 0) and they span the whole peg height.
-  Open, the pad centres are 0.076 apart (opening 0.76) symmetric about the hand point; the
-  fingers (r_close ∈ [0, 0.04], l_close ∈ [−0.03, 0], axis +y, armature 100, damping 1000,
-  position actuators kp 400, ctrl ±1 as in the reference) meet at y = +0.005 fully closed. The
-  reference's finger/claw offsets come from its mesh model and are not reproduced exactly.
+- **Arm → hand on three slide joints.** The reference welds a mocap body to the hand of a 7-dof
+  arm (weld solref 0.02 1). Here the hand body rides on world-aligned slide joints x, y, z whose
+  position servos track the target (ctrl[:3] = target, i.e. the mocap position). The weld is a
+  critically damped spring of time constant 0.02 s; the servos give the same law per unit mass:
+  kp = 2500·m, joint damping 100·m (m = 1.1 kg, hand + fingers; the reference arm's inertia is
+  not modelled), gravity compensated (`gravcomp`). The hand keeps the mocap quat's orientation
+  (1, 0, 1, 0: fingers down) exactly, built into the geometry; the weld lets it tilt slightly.
+  No arm links, no arm or palm collisions.
+- **Gripper.** As the reference: claws at hand y ∓0.05 (their end-effector sites give the
+  opening: 1.0 when open), pads 0.003 inside them, boxes 0.045×0.003×0.015 turned by the quat
+  (world half-extents x 0.015, y 0.003, z 0.045); r_close ∈ [0, 0.04], l_close ∈ [−0.03, 0]
+  along +y, armature 100, damping 1000, position actuators kp 400, ctrl ±1. Fully closed the
+  pads' inner faces are 0.018 apart, narrower than the peg (0.03): a held peg is squeezed with
+  the fingers at their limits (opening ≈ 0.30), in the reference geometry too.
+- **Hand point.** "hand xyz" is the servoed hand point (the reference observes the end-effector
+  centre, which its mesh model puts ≈ 4 mm below the welded hand). The pads' centres are 0.005
+  below it, so at the lowest target z = 0.05 their bottoms touch the table top (z = 0) and they
+  span the peg's height; no pad ↔ table contact is needed. A peg lying on the table (top z 0.03)
+  cannot reach the hand above the pads (z ≥ 0.09); no pad ↔ pad contact.
 - **Peg → three slide joints.** The reference peg is a free body with mass 0.1 and rotational
-  inertia 1e5 ("practically translation-only"); here it is exactly translation-only (slide x, y,
-  z, damping 0.005, mass 0.1). Everything in the scene then translates without rotating, which
-  makes the next three items exact up to the listed approximations:
+  inertia 1e5 ("practically translation-only"); here it is exactly translation-only (slide x,
+  y, z, damping 0.005, mass 0.1). With nothing in the scene rotating, the next three items are
+  exact up to the stated approximations:
 - **Walls → joint limits.** The retaining walls (inner faces at x = ±0.69, y = 0.21 / 0.99) are
-  the limits of the peg's x / y slide joints (peg centre x ∈ ±0.57, y ∈ [0.225, 0.975]). They
-  act on the peg only (as in the reference, where they collide with the peg only), are
-  frictionless, and are infinitely tall: the reference's walls are 0.12 tall, so a peg carried
-  higher could cross them there (only at y, as the hand's x range keeps the carried peg's ends
-  inside x = ±0.65). Visual wall boxes are kept (no collision).
+  the limits of the peg's x / y joints (peg centre x ∈ ±0.57, y ∈ [0.225, 0.975]). Like the
+  reference's walls they act on the peg only; they are frictionless and infinitely tall (the
+  reference's are 0.12 tall, so a peg carried higher could cross them, at y only: the hand's x
+  range keeps a carried peg inside x = ±0.65). Soft like contacts: ≈ 5 mm deep under the
+  hand's full push. Visual wall boxes are kept (no collision).
 - **Peg ↔ table → one sphere contact.** A translating box on a plane needs one contact: a sphere
   of radius 0.015 (the peg's half-height) at the peg centre vs the table plane gives the same
-  support height and friction (1). The reference box-on-plane has up to 4 contacts whose
-  positions matter only for torques, which a translation-only peg does not feel.
+  support height and friction (1). The reference's box-on-plane has up to 4 contacts, whose
+  positions only matter for torques.
 - **Pads ↔ peg → one sphere contact per pad.** Two non-rotating boxes touch exactly when the pad
   centre enters the Minkowski sum of the two boxes. Each pad collides through a sphere of radius
   0.003 (its half-thickness) at its centre against an invisible peg box of half-size peg + pad −
-  0.003 = (0.132, 0.015, 0.057); the sum's edges are rounded by 3 mm, the only geometric
-  difference. Friction 2 (pads' 2, 0.1, 0.002; condim 3: torsional/rolling friction needs
-  rotation). One contact instead of box-box's 4 makes the contact 4× softer-stacked at equal
-  solref, i.e. slightly deeper (sub-mm) at equal force.
-- **No palm/finger-link/table collisions for the hand.** The target z ≥ 0.05 keeps the pads above
-  the table; a peg lying on the table (top z = 0.03) cannot reach the hand above the pads (z ≥
-  0.09). No pad ↔ pad contact (the fingers' limits stop them where the pads meet).
+  0.003 = (0.132, 0.015, 0.057): the sum with its edges rounded by 3 mm, the only geometric
+  difference. Friction 2 and solref 0.01 1 as the reference pads; condim 3 (torsional friction
+  needs rotation; the reference: 4).
+- **One contact as stiff as four.** A soft contact's regulariser is per row, so the reference's
+  4 parallel box contacts are stiffer than one. Each single contact (pads, table) and the wall
+  limits get solimp d0, dmax with (1 − d)/d divided by 4 (`_stacked_solimp`): pads (0.95, 0.99)
+  → (0.9875, 0.9975), table and walls (0.9, 0.95) → (0.973, 0.987).
 - **Settled reset.** The reference simulates settling steps per reset; here the rest state (hand
   at (0.4, 0.8, 0.2) with its target there, fingers open, peg dropped from z 0.02 onto the
-  table) is simulated once with native MuJoCo at construction (400 physics steps, velocities
-  then zeroed), and reset = that state with the peg's x, y shifted by U(±0.05) (translation-only,
-  so the shift is exact; `_reset_physics` runs no physics).
+  table) is simulated once with native MuJoCo at construction (`settle_steps`, velocities then
+  zeroed), and reset = that state with the peg's x, y shifted by U(±0.05) and the peg's
+  kinematic fields shifted with it (exact for a translation); `_reset_physics` runs no physics.
 - **Observation from qpos.** Positions are read from qpos (exact for slide joints), i.e. after the
   last physics substep; `site_xpos` of an MJX step lags one substep behind. The sites pegHead
-  (−0.1, 0, 0), pegGrasp (0.03, 0, 0.01) and the pad sites are kept for rendering.
-- **Solver.** Newton, 6 iterations, 8 line-search iterations, pyramidal cones, no contact margin;
-  `max_contact_points` = 3 (all there are).
+  (−0.1, 0, 0), pegGrasp (0.03, 0, 0.01) and the end-effector sites are kept for rendering.
+- **Solver.** Newton, 4 iterations (3 already match 100 to 1e-4 in the scripted episodes; 1 is
+  unstable), 8 line-search iterations, pyramidal cones, dense Jacobian, no contact margin (the
+  reference pads: 0.001); `max_contact_points` = 3 (all there are). Joint damping is explicit
+  (eulerdamp off, ≈ 30 % faster on CPU; the stiffest term, the hand's damping, has
+  c·dt/m = 0.25, well inside explicit stability): the scripted pegHead trajectories move by
+  ≤ 5 mm and first successes by ≤ 1 step versus implicit damping.
 
-Goal space (a box, `goal_low` / `goal_high`): where pegHead can be: x ∈ [−0.67, 0.47] (peg centre
-x ∈ ±0.57, head 0.1 behind it), y ∈ [0.225, 0.975], z ∈ [0.015, 0.5] (resting on the table up to
-the hand's highest target).
+Goal space (`goal_bounds`): "reachable" (default) is where pegHead can be: x ∈ [−0.67, 0.47]
+(peg centre x ∈ ±0.57, head 0.1 behind it), y ∈ [0.225, 0.975], z ∈ [0.015, 0.5] (resting on
+the table up to the hand's highest target); "reference" is the reference env's goal space
+(−0.6, 0.2, 0.01478)…(0.6, 1.0, 0.4).
 """
 
 from __future__ import annotations
@@ -81,7 +94,19 @@ from mujoco import mjx
 
 from envs_mjx import base
 
-__all__ = ["SawyerPegConfig", "SawyerPegEnv", "TASKS", "build_mjcf", "HAND_INIT", "PEG_INIT"]
+__all__ = [
+    "GOAL_BOUNDS",
+    "HAND_INIT",
+    "PEG_INIT",
+    "REFERENCE_PHYSICS",
+    "TASKS",
+    "SawyerPegConfig",
+    "SawyerPegEnv",
+    "build_mjcf",
+    "observe",
+    "observe_np",
+    "settled_state",
+]
 
 # ---- constants of the scene (SPEC §1.3) ------------------------------------------------------
 HAND_INIT = (0.4, 0.8, 0.2)
@@ -114,8 +139,13 @@ TASKS: dict[str, TaskFacts] = {
     "SawyerPegPickPlace": TaskFacts((-0.3, 0.4, 0.2)),
 }
 
-GOAL_LOW = (-WALL_X + PEG_HALF[0] + PEG_HEAD[0], WALL_Y[0] + PEG_HALF[1], PEG_HALF[2])
-GOAL_HIGH = (WALL_X - PEG_HALF[0] + PEG_HEAD[0], WALL_Y[1] - PEG_HALF[1], MOCAP_HIGH[2])
+GOAL_BOUNDS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "reachable": (
+        (-WALL_X + PEG_HALF[0] + PEG_HEAD[0], WALL_Y[0] + PEG_HALF[1], PEG_HALF[2]),
+        (WALL_X - PEG_HALF[0] + PEG_HEAD[0], WALL_Y[1] - PEG_HALF[1], MOCAP_HIGH[2]),
+    ),
+    "reference": ((-0.6, 0.2, 0.01478), (0.6, 1.0, 0.4)),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +154,7 @@ class SawyerPegConfig:
 
     frame_skip: int = 5
     timestep: float = 0.0025
-    solver_iterations: int = 6  # MuJoCo default: 100
+    solver_iterations: int = 4  # MuJoCo default: 100
     ls_iterations: int = 8  # MuJoCo default: 50
     peg_noise: float = 0.05  # peg x, y ~ U(±peg_noise) around (0.4, 0.8)
     horizon: int = 200
@@ -134,6 +164,8 @@ class SawyerPegConfig:
     # "boxes": the reference's contact geometry (pad boxes vs peg box, condim 4, box-on-plane
     # table), 12 slots, for checking the fast model against it.
     contacts: str = "spheres"
+    eulerdamp: bool = False  # implicit joint damping in the Euler step (MuJoCo default: on)
+    goal_bounds: str = "reachable"  # "reachable" | "reference" (see the module docstring)
 
     def __post_init__(self):
         if self.frame_skip < 1:
@@ -153,12 +185,16 @@ class SawyerPegConfig:
             raise ValueError(f"success_radius {self.success_radius} must be > 0")
         if self.contacts not in ("spheres", "boxes"):
             raise ValueError(f"contacts {self.contacts!r} not in ('spheres', 'boxes')")
+        if self.goal_bounds not in GOAL_BOUNDS:
+            raise ValueError(f"goal_bounds {self.goal_bounds!r} not in {tuple(GOAL_BOUNDS)}")
         if self.settle_steps < 1:
             raise ValueError(f"settle_steps {self.settle_steps} must be ≥ 1")
 
 
 # The reference's contact geometry and solver (slow in MJX): make(name, **REFERENCE_PHYSICS).
-REFERENCE_PHYSICS: dict[str, Any] = dict(contacts="boxes", solver_iterations=100, ls_iterations=50)
+REFERENCE_PHYSICS: dict[str, Any] = dict(
+    contacts="boxes", solver_iterations=100, ls_iterations=50, eulerdamp=True
+)
 
 
 def _f(*v: float) -> str:
@@ -226,7 +262,9 @@ def build_mjcf(cfg: SawyerPegConfig) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep:.6g}" integrator="Euler" solver="Newton" cone="pyramidal"
           jacobian="dense" iterations="{cfg.solver_iterations}"
-          ls_iterations="{cfg.ls_iterations}"/>
+          ls_iterations="{cfg.ls_iterations}">
+    <flag eulerdamp="{"enable" if cfg.eulerdamp else "disable"}"/>
+  </option>
   <default>
     <geom contype="0" conaffinity="0" condim="3" margin="0"/>
     <joint limited="false" armature="0"/>
@@ -344,8 +382,8 @@ class SawyerPegEnv(base.GoalEnv):
             horizon=config.horizon,
             success_radius=config.success_radius,
             final_goal=TASKS[name].final_goal,
-            goal_low=GOAL_LOW,
-            goal_high=GOAL_HIGH,
+            goal_low=GOAL_BOUNDS[config.goal_bounds][0],
+            goal_high=GOAL_BOUNDS[config.goal_bounds][1],
             action_low=(-1.0,) * 4,
             action_high=(1.0,) * 4,
         )
