@@ -4,6 +4,8 @@ precision), one meta-train epoch, and a PyTorch baseline of the same math in the
     python experiments/bench_cnml.py                      # GPU: Q ∈ {2600, 10000, 100000}, H 2048
     python experiments/bench_cnml.py --quick              # CPU smoke run, tiny sizes
     python experiments/bench_cnml.py --csv build/bench_cnml.csv
+    # the headline numbers only (≈ 2 min on one H100):
+    python experiments/bench_cnml.py --queries 2600 --precisions highest,TF32_TF32_F32_X3
 
 Every implementation gets the same parameters, pool, queries and per-query context indices, so
 outputs are compared elementwise: ``diff_ref`` is max |p − p_ref| against the naive JAX path at
@@ -25,9 +27,12 @@ import os
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# JAX and PyTorch share the card in this process: don't let JAX grab 75% of it up front.
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from outpace_jax import cnml  # noqa: E402
@@ -125,7 +130,11 @@ def torch_predict(params, q, cx, cy, idx, cfg: cnml.CNMLConfig, mode: str, chunk
             res = torch.cat(out)
         if dev == "cuda":
             torch.cuda.synchronize()
-    return res.cpu().numpy()
+    res = res.cpu().numpy()
+    if dev == "cuda":
+        del ps, tq, tcx, tcy, tidx
+        torch.cuda.empty_cache()
+    return res
 
 
 def _torch_time(fn):
@@ -146,7 +155,7 @@ def main(argv=None):
     ap.add_argument("--impls", default="naive,fast-dense,fast-gather,fast-fused")
     ap.add_argument("--naive-chunk", type=int, default=64)
     ap.add_argument("--fast-chunk", type=int, default=4096)
-    ap.add_argument("--naive-max-q", type=int, default=100_000)
+    ap.add_argument("--naive-max-q", type=int, default=10_000)
     ap.add_argument("--torch-loop-max-q", type=int, default=2600)
     ap.add_argument("--torch-vmap-max-q", type=int, default=10_000)
     ap.add_argument("--torch-chunk", type=int, default=128)
@@ -235,8 +244,9 @@ def main(argv=None):
                                           precision=prec)
                 fn = jax.jit(lambda qj, idx, cfg=cfg: cnml.predict(params, qj, (cxj, cyj), None,
                                                                    cfg, context_idx=idx))
+                reps = args.repeats if nq <= 10_000 else min(args.repeats, 3)
                 try:
-                    t, p = _time(lambda fn=fn: fn(qj, idx), args.repeats)
+                    t, p = _time(lambda fn=fn: fn(qj, idx), reps)
                 except Exception as e:  # unsupported precision / out of memory
                     print(f"{impl} {prec} Q={nq}: failed: {type(e).__name__}: "
                           f"{str(e).splitlines()[0][:160]}")

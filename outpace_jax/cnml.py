@@ -357,6 +357,14 @@ def meta_train_epoch(state: CNMLState, data: MetaNMLData, rng: jax.Array,
 # inference
 
 
+def context_from_data(data: MetaNMLData) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The finetune pool for ``predict`` from meta-training data: (x [P+N, D], y [P+N])."""
+    x = jnp.concatenate([data.pos, data.neg], 0)
+    y = jnp.concatenate([jnp.ones((data.pos.shape[0],), jnp.int32),
+                         jnp.zeros((data.neg.shape[0],), jnp.int32)])
+    return x, y
+
+
 def sample_context_indices(rng: jax.Array, n_queries: int, pool_size: int, n_context: int
                            ) -> jnp.ndarray:
     """Reference semantics: every query draws its own n_context pool indices uniformly with

@@ -271,8 +271,8 @@ def test_meta_train_epoch_learns(toy_trained):
 
 def test_toy_fig2_property(toy_trained):
     data, state, _ = toy_trained
-    ctx = (jnp.concatenate([data.pos, data.neg]),
-           jnp.concatenate([jnp.ones(256, jnp.int32), jnp.zeros(256, jnp.int32)]))
+    ctx = cnml.context_from_data(data)
+    assert ctx[0].shape == (512, 2) and int(ctx[1].sum()) == 256
     rng = np.random.default_rng(1)
     on_pos = jnp.asarray(rng.normal(size=(16, 2)) * 0.3 + 2.0, jnp.float32)
     on_neg = jnp.asarray(rng.normal(size=(16, 2)) * 0.3 - 2.0, jnp.float32)
