@@ -219,8 +219,34 @@ def main(argv=None):
         q = (rng.uniform(-4.0, 4.0, size=(nq, dim))).astype(np.float32)
         qj = jnp.asarray(q)
         idx = cnml.sample_context_indices(jax.random.PRNGKey(nq), nq, args.pool, base.n_context)
-        ref = None
-        p_torch = None
+        ref, ref_note, p_torch = None, "", None
+
+        def run_jax(impl, prec):
+            name, _, pool = impl.partition("-")
+            cfg = dataclasses.replace(base, impl=name, pool_mode=pool or "dense", precision=prec)
+            fn = jax.jit(lambda qj, idx, cfg=cfg: cnml.predict(params, qj, (cxj, cyj), None, cfg,
+                                                               context_idx=idx))
+            reps = args.repeats if nq <= 10_000 else min(args.repeats, 3)
+            try:
+                t, p = _time(lambda: fn(qj, idx), reps)
+            except Exception as e:  # unsupported precision / out of memory
+                print(f"{impl} {prec} Q={nq}: failed: {type(e).__name__}: "
+                      f"{str(e).splitlines()[0][:160]}")
+                return None
+            return t, np.asarray(p)
+
+        # The float32 reference first, so every later row can be compared against it.
+        jax_impls = [(i, pr) for pr in precisions for i in impls
+                     if not (i == "naive" and nq > args.naive_max_q)]
+        first = ("naive", "highest") if ("naive", "highest") in jax_impls else None
+        if first is None and ("fast-dense", "highest") in jax_impls:
+            first = ("fast-dense", "highest")
+        done = {}
+        if first is not None:
+            res = run_jax(*first)
+            if res is not None:
+                done[first] = res
+                ref, ref_note = res[1], f"ref={first[0]}@highest"
         if have_torch:
             for mode, lim in (("loop", args.torch_loop_max_q), ("vmap", args.torch_vmap_max_q)):
                 if nq > lim:
@@ -233,30 +259,17 @@ def main(argv=None):
                     params, q, cx, cy, np.asarray(idx), base, mode, args.torch_chunk))
                 if p_torch is None:
                     p_torch = p
-                record("predict", f"torch-{mode}", "float32", nq, t,
-                       diff_torch=float(np.max(np.abs(p - p_torch))))
-        for prec in precisions:
-            for impl in impls:
-                if impl == "naive" and nq > args.naive_max_q:
-                    continue
-                name, _, pool = impl.partition("-")
-                cfg = dataclasses.replace(base, impl=name, pool_mode=pool or "dense",
-                                          precision=prec)
-                fn = jax.jit(lambda qj, idx, cfg=cfg: cnml.predict(params, qj, (cxj, cyj), None,
-                                                                   cfg, context_idx=idx))
-                reps = args.repeats if nq <= 10_000 else min(args.repeats, 3)
-                try:
-                    t, p = _time(lambda fn=fn: fn(qj, idx), reps)
-                except Exception as e:  # unsupported precision / out of memory
-                    print(f"{impl} {prec} Q={nq}: failed: {type(e).__name__}: "
-                          f"{str(e).splitlines()[0][:160]}")
-                    continue
-                p = np.asarray(p)
-                if impl == "naive" and prec == "highest":
-                    ref = p
                 dr = float(np.max(np.abs(p - ref))) if ref is not None else np.nan
-                dt = float(np.max(np.abs(p - p_torch))) if p_torch is not None else np.nan
-                record("predict", impl, prec, nq, t, dr, dt)
+                record("predict", f"torch-{mode}", "float32", nq, t, dr,
+                       float(np.max(np.abs(p - p_torch))), ref_note)
+        for key in jax_impls:
+            res = done.get(key) or run_jax(*key)
+            if res is None:
+                continue
+            t, p = res
+            dr = float(np.max(np.abs(p - ref))) if ref is not None else np.nan
+            dt = float(np.max(np.abs(p - p_torch))) if p_torch is not None else np.nan
+            record("predict", key[0], key[1], nq, t, dr, dt, ref_note)
 
     if not args.no_train:
         data = cnml.MetaNMLData(jnp.asarray(cx[:half]), jnp.asarray(cx[half:]))
