@@ -34,8 +34,10 @@ def scripted_action(obs, t, mode, goal, noise, xp):
     obs: [13] policy obs (hand xyz, opening, pegHead xyz, ag, goal); t: step; mode: PP | PUSH |
     WALL | RANDOM; goal: [3]; noise: [4] uniform actions for RANDOM → action [4].
     PP/PUSH: above the grasp site, descend with the gripper open, close, then carry the head to
-    the goal (PUSH keeps the hand at its lowest, so the peg slides on the table). WALL: closed
-    gripper lands behind (+y of) the peg and pushes it toward −y into the wall.
+    the goal (PUSH keeps the hand at its lowest, so the peg slides on the table all the way).
+    WALL: the closed gripper lands behind (+y of) the peg and pushes it along −y to the goal's y
+    (or into the wall). A pure push along −x is out of reach: the peg's +x end starts at
+    x ≥ 0.47 + 0.015 pad half-width, beyond most of the hand's range x ≤ 0.5.
     """
     hand, head = obs[:3], obs[4:7]
     grasp = head + HEAD_TO_GRASP
@@ -62,15 +64,17 @@ def scripted_action(obs, t, mode, goal, noise, xp):
     wx = head[0] + 0.1
     w_above = toward(xp.stack([wx, behind_y, xp.asarray(0.12, head.dtype)]))
     w_down = toward(xp.stack([wx, behind_y, xp.asarray(0.04, head.dtype)]))
-    w_push = toward(xp.stack([wx, goal[1], xp.asarray(0.04, head.dtype)]))
+    w_push = toward(xp.stack([wx, goal[1] + 0.025, xp.asarray(0.04, head.dtype)]))
     wall = xp.where(t < 30, cat(w_above, 1.0), xp.where(t < 50, cat(w_down, 1.0), cat(w_push, 1.0)))
     return xp.where(
         mode == PP, grab, xp.where(mode == PUSH, grab_drag, xp.where(mode == WALL, wall, noise))
     )
 
 
-MODES = np.array([PP, PP, PUSH, PUSH, WALL, RANDOM, RANDOM], np.int32)
-GOALS = np.stack([GOAL_PP, GOAL_PP, GOAL_PUSH, GOAL_PUSH, GOAL_WALL, GOAL_PP, GOAL_PP])
+MODES = np.array([PP, PP, PUSH, PUSH, WALL, WALL, RANDOM, RANDOM], np.int32)
+GOALS = np.stack(
+    [GOAL_PP, GOAL_PP, GOAL_PUSH, GOAL_PUSH, GOAL_WALL, GOAL_PUSH, GOAL_PP, GOAL_PP]
+)
 
 
 @pytest.fixture(scope="module")
@@ -130,9 +134,19 @@ def test_scripted_push_reaches_goal_on_the_table(batch):
         assert z.min() > 0.01 and z.max() < 0.02  # slid on the table all the way
 
 
+def test_push_from_behind_moves_the_peg_to_the_goal_y(batch):
+    _, (obs0, _, obs, _, _, qpos) = batch
+    i = np.nonzero(MODES == WALL)[0][1]
+    peg = qpos[i, :, 5:8]
+    assert obs0[i, 5] - peg[-1, 1] > 0.3  # pushed 0.35–0.45 along −y …
+    assert abs(peg[-1, 1] - GOAL_PUSH[1]) < 0.04  # … to the goal's y (momentum: ≈ 2 cm over)
+    assert abs(peg[-1, 0] - (obs0[i, 4] + 0.1)) < 0.01  # pushing along y does not move x
+    assert np.all(np.abs(peg[:, 2] - 0.015) < 2e-3)  # stays on the table
+
+
 def test_push_from_behind_stops_at_the_wall(batch):
     _, (obs0, _, obs, _, _, qpos) = batch
-    (i,) = np.nonzero(MODES == WALL)[0]
+    i = np.nonzero(MODES == WALL)[0][0]
     peg = qpos[i, :, 5:8]
     y_min = sawyer_peg.WALL_Y[0] + sawyer_peg.PEG_HALF[1]
     # the wall holds: a soft limit, ≈ 5 mm deep under the hand's full push (the reference's
