@@ -4,8 +4,10 @@ precision), one meta-train epoch, and a PyTorch baseline of the same math in the
     python experiments/bench_cnml.py                      # GPU: Q ∈ {2600, 10000, 100000}, H 2048
     python experiments/bench_cnml.py --quick              # CPU smoke run, tiny sizes
     python experiments/bench_cnml.py --csv build/bench_cnml.csv
-    # the headline numbers only (≈ 2 min on one H100):
-    python experiments/bench_cnml.py --queries 2600 --precisions highest,TF32_TF32_F32_X3
+    # split so that each part stays well inside a 10-minute command:
+    python experiments/bench_cnml.py --queries 2600 --no-train --csv build/bench_cnml_2600.csv
+    python experiments/bench_cnml.py --queries 10000,100000 --no-train --no-torch
+    python experiments/bench_cnml.py --no-predict --csv build/bench_cnml_train.csv
 
 Every implementation gets the same parameters, pool, queries and per-query context indices, so
 outputs are compared elementwise: ``diff_ref`` is max |p − p_ref| against the naive JAX path at
@@ -64,7 +66,7 @@ def torch_predict(params, q, cx, cy, idx, cfg: cnml.CNMLConfig, mode: str, chunk
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
     dev = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    ps = [(torch.tensor(np.asarray(w), device=dev), torch.tensor(np.asarray(b), device=dev))
+    ps = [(torch.tensor(np.array(w), device=dev), torch.tensor(np.array(b), device=dev))
           for w, b in params]
     s = cfg.input_scale
     tq = torch.tensor(np.asarray(q) * s, dtype=torch.float32, device=dev)
@@ -161,7 +163,8 @@ def main(argv=None):
     ap.add_argument("--torch-chunk", type=int, default=128)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-torch", action="store_true")
-    ap.add_argument("--no-train", action="store_true")
+    ap.add_argument("--no-train", action="store_true", help="skip the meta-train epoch rows")
+    ap.add_argument("--no-predict", action="store_true", help="only the meta-train epoch rows")
     ap.add_argument("--csv", default=None)
     ap.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
     args = ap.parse_args(argv)
@@ -175,7 +178,7 @@ def main(argv=None):
         n_outer, n_points = 63, 64
     else:
         n_outer, n_points = 1023, 512
-    qs = [int(x) for x in args.queries.split(",")]
+    qs = [] if args.no_predict else [int(x) for x in args.queries.split(",")]
     precisions = args.precisions.split(",")
     impls = args.impls.split(",")
     dim = 2
@@ -304,7 +307,7 @@ def main(argv=None):
             for k in base_keys:
                 if k[1].startswith("fast"):
                     print(f"  Q={nq:>7d}  {b:10s} / {k[1]:12s} [{k[2]}] = {bt / by[k]:8.1f}x")
-    if args.csv:
+    if args.csv and rows:
         os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
         with open(args.csv, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(rows[0]))
