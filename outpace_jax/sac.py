@@ -275,7 +275,8 @@ def init(rng: jax.Array, config: SACConfig, obs_size: int, action_size: int,
     return SACState(
         actor_params=actor_params,
         critic_params=critic_params,
-        target_critic_params=critic_params,
+        # a copy, not an alias: callers donate the state (one buffer may not be donated twice)
+        target_critic_params=jax.tree.map(jnp.copy, critic_params),
         log_alpha=log_alpha,
         actor_opt_state=_adam(hp, hp.lr).init(actor_params),
         critic_opt_state=_adam(hp, hp.lr).init(critic_params),
