@@ -471,9 +471,41 @@ def _pool_combine(coef: jnp.ndarray, pool: jnp.ndarray, idx: jnp.ndarray, mode: 
     return jnp.sum(coef[..., None] * g[:, None, :, :], axis=2)
 
 
-def _predict_fast(params: Params, q: jnp.ndarray, cx: jnp.ndarray, cy: jnp.ndarray,
-                  idx: jnp.ndarray, config: CNMLConfig, pool_mode: str) -> jnp.ndarray:
-    """Low-rank form of ``_predict_naive`` (see module docstring). Same arguments.
+@flax.struct.dataclass
+class PreparedContext:
+    """A finetune pool plus its query-independent fast-path quantities (``prepare_context``).
+
+    Valid only for the params it was prepared with. Pass it to ``predict`` in place of (x, y)
+    when several ``predict`` calls share a pool and params (e.g. small batches of queries in a
+    rollout loop), so the pool's forward/backward pass (≈ 2·M·H² multiply-adds) is done once.
+    """
+
+    x: jnp.ndarray  # [M, D], already multiplied by input_scale
+    y: jnp.ndarray  # [M] int32
+    h: list  # per layer l: the pool's input to layer l, [M, d_{l−1}]
+    su: list  # per hidden layer l: (p_1 − y)·u_l, [M, d_l]
+    s: jnp.ndarray  # [M] p_1 − y
+
+
+def prepare_context(params: Params, context: Sequence[jnp.ndarray],
+                    config: CNMLConfig = CNMLConfig()) -> PreparedContext:
+    """Scale the pool (x [M, D] raw, y [M]) and run its unadapted trace once for ``params``."""
+    cx, cy = context
+    _check_dim(params, cx, "context x")
+    if cy.shape != (cx.shape[0],):
+        raise ValueError(f"context y must have shape [{cx.shape[0]}], got {cy.shape}")
+    x = jnp.asarray(cx, jnp.float32) * config.input_scale
+    y = jnp.asarray(cy, jnp.int32)
+    with _precision(config):
+        h, u, p1 = _forward_trace(params, x)
+        s = p1 - y.astype(jnp.float32)
+        su = [s[:, None] * ul for ul in u[:-1]]
+    return PreparedContext(x=x, y=y, h=h, su=su, s=s)
+
+
+def _predict_fast(params: Params, q: jnp.ndarray, pool: PreparedContext, idx: jnp.ndarray,
+                  config: CNMLConfig, pool_mode: str) -> jnp.ndarray:
+    """Low-rank form of ``_predict_naive``: q [Q, D] scaled, idx [Q, K] → p [Q].
 
     With g_i = a_i (p_1,i − y_i) and u_{l,i} the unadapted backprop of (−1, 1), for each query
     and label c: z'_l = h'_{l−1} W_l + b_l − α [Σ_ctx g_i (h'_{l−1}·h_{l−1,i} + 1) u_{l,i}
@@ -483,9 +515,7 @@ def _predict_fast(params: Params, q: jnp.ndarray, cx: jnp.ndarray, cy: jnp.ndarr
     n_layers = len(params)
     sign = jnp.array([-1.0, 1.0], jnp.float32)
     # Shared by every query: the pool's activations and (p_1 − y)-scaled backprop signals.
-    pool_h, pool_u, pool_p1 = _forward_trace(params, cx)
-    pool_s = pool_p1 - cy.astype(jnp.float32)  # [M]
-    pool_su = [pool_s[:, None] * u for u in pool_u[:-1]]  # hidden layers: [M, d_l]
+    cx, pool_h, pool_su, pool_s = pool.x, pool.h, pool.su, pool.s
 
     def chunk(qc, ic):
         qh, qu, qp1 = _forward_trace(params, qc)
@@ -528,41 +558,54 @@ def resolve_impl(config: CNMLConfig) -> tuple[str, str]:
     return impl, pool
 
 
-def predict(params: Params, queries: jnp.ndarray, context: Sequence[jnp.ndarray],
-            rng: jax.Array | None, config: CNMLConfig = CNMLConfig(),
-            context_idx: jnp.ndarray | None = None) -> jnp.ndarray:
+def predict(params: Params, queries: jnp.ndarray,
+            context: Sequence[jnp.ndarray] | PreparedContext, rng: jax.Array | None,
+            config: CNMLConfig = CNMLConfig(), context_idx: jnp.ndarray | None = None
+            ) -> jnp.ndarray:
     """p_CNML(e=1|q) [Q] for queries [Q, D] (raw, unscaled).
 
-    context: (x [M, D] raw, y [M] int labels) — the finetune pool. Each query uses n_context
-    pool points: ``context_idx`` [Q, K] (per query), [K] (shared by all queries), or, when None,
-    drawn with ``sample_context_indices(rng, …)`` (reference semantics; rng required).
+    context: (x [M, D] raw, y [M] int labels) — the finetune pool — or a ``PreparedContext``
+    of it for these params. Each query uses n_context pool points: ``context_idx`` [Q, K]
+    (per query), [K] (shared by all queries), or, when None, drawn with
+    ``sample_context_indices(rng, …)`` (reference semantics; rng required).
     """
     _check_dim(params, queries, "queries")
-    cx, cy = context
-    _check_dim(params, cx, "context x")
-    if cy.shape != (cx.shape[0],):
-        raise ValueError(f"context y must have shape [{cx.shape[0]}], got {cy.shape}")
+    pool = context if isinstance(context, PreparedContext) else None
+    if pool is None:
+        cx, cy = context
+        _check_dim(params, cx, "context x")
+        if cy.shape != (cx.shape[0],):
+            raise ValueError(f"context y must have shape [{cx.shape[0]}], got {cy.shape}")
+        m = cx.shape[0]
+    else:
+        _check_dim(params, pool.x, "context x")
+        m = pool.x.shape[0]
     nq = queries.shape[0]
     if nq < 1:
         raise ValueError(f"need at least one query, got shape {queries.shape}")
     if context_idx is None:
         if rng is None:
             raise ValueError("rng is required when context_idx is None")
-        context_idx = sample_context_indices(rng, nq, cx.shape[0], config.n_context)
+        context_idx = sample_context_indices(rng, nq, m, config.n_context)
     elif context_idx.ndim == 1:
         context_idx = jnp.broadcast_to(context_idx[None, :], (nq, context_idx.shape[0]))
     if context_idx.ndim != 2 or context_idx.shape[0] != nq:
         raise ValueError(f"context_idx must be [K] or [{nq}, K], got {context_idx.shape}")
     context_idx = jnp.asarray(context_idx, jnp.int32)
-    s = config.input_scale
-    q = jnp.asarray(queries, jnp.float32) * s
-    cx = jnp.asarray(cx, jnp.float32) * s
-    cy = jnp.asarray(cy, jnp.int32)
-    impl, pool = resolve_impl(config)
-    with _precision(config):
-        if impl == "naive":
+    q = jnp.asarray(queries, jnp.float32) * config.input_scale
+    impl, pool_mode = resolve_impl(config)
+    if impl == "naive":
+        if pool is None:
+            cx = jnp.asarray(cx, jnp.float32) * config.input_scale
+            cy = jnp.asarray(cy, jnp.int32)
+        else:
+            cx, cy = pool.x, pool.y
+        with _precision(config):
             return _predict_naive(params, q, cx, cy, context_idx, config)
-        return _predict_fast(params, q, cx, cy, context_idx, config, pool)
+    if pool is None:
+        pool = prepare_context(params, context, config)
+    with _precision(config):
+        return _predict_fast(params, q, pool, context_idx, config, pool_mode)
 
 
 # --------------------------------------------------------------------------------------------

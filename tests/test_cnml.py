@@ -140,6 +140,12 @@ def test_fast_equals_naive_random_sampling_and_shared_pool():
     naive_s = f("naive", "dense", context_idx=shared)
     np.testing.assert_allclose(f("fast", "dense", context_idx=shared), naive_s, atol=1e-5)
     np.testing.assert_allclose(f("fast", "fused", context_idx=shared), naive_s, atol=1e-5)
+    # A pool prepared once gives the same numbers (both implementations).
+    prep = cnml.prepare_context(params, (cx, cy), cfg)
+    g = lambda impl: np.asarray(cnml.predict(params, jnp.asarray(q), prep, key,
+                                             dataclasses.replace(cfg, impl=impl)))
+    np.testing.assert_allclose(g("fast"), naive, atol=1e-5)
+    np.testing.assert_allclose(g("naive"), naive, atol=1e-6)
     # Same seed → same numbers; another seed → other context → other numbers.
     np.testing.assert_array_equal(f("fast", "dense"), f("fast", "dense"))
     other = np.asarray(cnml.predict(params, jnp.asarray(q), (cx, cy), jax.random.PRNGKey(6),
