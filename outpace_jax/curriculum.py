@@ -146,7 +146,7 @@ def episode_goals(rng: jax.Array, goals: jax.Array, n: int, noise: jax.Array,
     def draw(key):
         k1, k2 = jax.random.split(key)
         pick = goals[jax.random.randint(k1, (n,), 0, goals.shape[0])]
-        return jnp.clip(pick + noise * jax.random.normal(k2, (n, g)), low, high)
+        return jnp.clip(pick + noise * jax.random.normal(k2, (n, g)), low[None], high[None])
 
     def body(carry, key):
         out = carry
@@ -171,7 +171,7 @@ def explore_goals(rng: jax.Array, ag: jax.Array, p_fn, radius: float, n_candidat
     k1, k2 = jax.random.split(rng)
     cand = ag[:, None, :] + jax.random.uniform(
         k1, (e, n_candidates, g), minval=-radius, maxval=radius)
-    cand = jnp.clip(cand, low, high)
+    cand = jnp.clip(cand, low[None, None], high[None, None])
     p = p_fn(cand.reshape(e * n_candidates, g)).reshape(e, n_candidates)
     pmax = jnp.max(p, axis=-1, keepdims=True)
     lowered = 0.4 - 0.02 * jnp.ceil(jnp.maximum(0.4 - pmax, 0.0) / 0.02 - 1e-6)

@@ -88,6 +88,11 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
     )
 
 
+def _lift(v: np.ndarray, x: jax.Array) -> jax.Array:
+    """v [D] shaped to broadcast against x [..., D] (the tests forbid implicit rank promotion)."""
+    return jnp.reshape(v, (1,) * (x.ndim - 1) + (-1,))
+
+
 class Program:
     """Static structure of a run: env, network shapes, buffer sizes. Methods are pure."""
 
@@ -131,10 +136,10 @@ class Program:
     # ---- scaling ----------------------------------------------------------------------------
     def scale_obs(self, obs: jax.Array) -> jax.Array:
         """Policy observation [..., O+2G] → network input."""
-        return (obs - self._obs_offset) / self._obs_width
+        return (obs - _lift(self._obs_offset, obs)) / _lift(self._obs_width, obs)
 
     def scale_goal(self, g: jax.Array) -> jax.Array:
-        return (g - self._goal_center) / self._goal_width
+        return (g - _lift(self._goal_center, g)) / _lift(self._goal_width, g)
 
     def policy_obs(self, raw: jax.Array, ag: jax.Array, goal: jax.Array) -> jax.Array:
         return self.scale_obs(jnp.concatenate([raw, ag, goal], axis=-1))
@@ -148,8 +153,10 @@ class Program:
         ks = jax.random.split(rng, 8)
         sac_hp = sac.SACHParams(lr=hp.sac_lr, adam_eps=hp.sac_adam_eps, gamma=hp.gamma,
                                 tau=hp.tau, alpha_init=hp.alpha_init)
-        f_hp = potential.PotentialHParams(lr=hp.f_lr, lam=hp.lam, bound=hp.lipschitz_bound,
-                                          target_noise=hp.f_target_noise)
+        # f_φ sees scaled goals, so the raw-space target noise (SPEC) is scaled too.
+        f_hp = potential.PotentialHParams(
+            lr=hp.f_lr, lam=hp.lam, bound=hp.lipschitz_bound,
+            target_noise=hp.f_target_noise / float(np.mean(self._goal_width)))
         T = self.T
         main_eps = max(cfg.buffer_capacity // T, 1)
         post_eps = max(cfg.post_capacity // T, 1)
@@ -239,8 +246,8 @@ class Program:
             ag = es.info["achieved_goal"]
             goal = es.info["goal"]
             if random_actions:
-                a = jax.random.uniform(k_act, (E, self.A), minval=env.action_low,
-                                       maxval=env.action_high)
+                a = jax.random.uniform(k_act, (E, self.A), minval=env.action_low[None],
+                                       maxval=env.action_high[None])
             else:
                 a = sac.act(state.sac, self.scale_obs(es.obs), k_act, False)
             nxt = jax.vmap(env.step)(es, a)
@@ -282,7 +289,7 @@ class Program:
             env_steps=state.env_steps + E * T,
             rng=rng,
         )
-        final = self.env.final_goal
+        final = self.env.final_goal[None]
         metrics = {
             "train/curriculum_success": jnp.mean(reached.astype(jnp.float32)),
             "train/goal_to_final": jnp.mean(jnp.linalg.norm(state.goals - final, axis=-1)),
@@ -375,7 +382,7 @@ class Program:
             return (es, hit | (es.info["success"] > 0)), None
 
         (es, hit), _ = jax.lax.scan(step, (es, jnp.zeros((n,), bool)), None, length=self.T)
-        final = env.final_goal
+        final = env.final_goal[None]
         return {
             "eval/success_rate": jnp.mean(hit.astype(jnp.float32)),
             "eval/final_dist": jnp.mean(jnp.linalg.norm(es.info["achieved_goal"] - final,

@@ -16,8 +16,8 @@ def test_outcome_examples_laws():
     u = curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4000, 0.5, "uniform")
     n = curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4000, 0.5, "normal")
     assert u.shape == n.shape == (4000, 2)
-    assert float(jnp.max(jnp.abs(u - g))) <= 0.5
-    assert abs(float(jnp.std(n - g)) - 0.5) < 0.03
+    assert float(jnp.max(jnp.abs(u - g[None]))) <= 0.5
+    assert abs(float(jnp.std(n - g[None])) - 0.5) < 0.03
     with pytest.raises(ValueError, match="laplace"):
         curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4, 0.5, "laplace")
 
@@ -40,7 +40,7 @@ def test_pool_keeps_only_moved_and_newest():
 
 
 def test_candidate_indices():
-    assert curriculum.candidate_indices(100, 4) == tuple(range(50, 101, 4))
+    assert curriculum.candidate_indices(100, 4) == (*range(50, 99, 4), 100)
     assert curriculum.candidate_indices(10, 4) == (5, 9, 10)
 
 
@@ -94,7 +94,7 @@ def test_episode_goals_redraws_satisfied_and_clips():
                                  start, 0.5, tries=10)
     # P(|N(0, .5²)|² ≤ .25) = 1 − e^{−1/2} ≈ 0.39 per draw: after 11 draws ≈ 3e-5 remain
     assert float(jnp.mean(jnp.linalg.norm(g, axis=-1) <= 0.5)) < 0.01
-    assert bool(jnp.all((g >= low) & (g <= high)))
+    assert bool(jnp.all((g >= low[None]) & (g <= high[None])))
 
 
 def test_explore_goals_threshold_and_softmax():

@@ -84,8 +84,9 @@ def test_rounds_run_and_resume_bit_identical(runner, tmp_path):
     prog = runner.program
     state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
     state, ms = run_rounds(runner, state, [0, 1])
-    # round 0: random actions, f_φ and the first meta-NML epoch; round 1: SAC updates too
-    assert "sac/critic_loss" in ms[1] and "cnml/meta_loss" in ms[0]
+    # round 0: random actions and f_φ; round 1: SAC updates and the first meta-NML epoch
+    assert "f/loss" in ms[0] and "sac/critic_loss" not in ms[0]
+    assert "sac/critic_loss" in ms[1] and "cnml/meta_loss" in ms[1]
     assert "eval/success_rate" in ms[0] and "curriculum/cost" in ms[1]
     for m in ms:
         for k, v in m.items():
