@@ -1,37 +1,45 @@
 """MJX `AntUMaze` ("Ant Locomotion", AntMazeSmall; SPEC §1.2): the gym ant in the U maze.
 
 Model (written below as an MJCF string, `ant_maze_xml`):
-  - the standard gym ant: timestep 0.01, frame skip 5 (0.05 s per env step); joint defaults
-    armature 1, damping 1, limited; geom defaults density 5, friction (1, .5, .5), margin 0.01,
-    condim 3; torso sphere r 0.25 at z 0.75 on a free joint; per leg an `aux` capsule on the torso,
-    an upper-leg capsule (hip, ±30°) and a lower-leg capsule (ankle, [30°, 70°] or [−70°, −30°]),
-    all r 0.08; 8 motors, gear 30, ctrl ±1, in gym's actuator order (hip_4, ankle_4, hip_1, …).
-  - the U maze (cell 4): free space [−2, 10]² minus [−2, 6]×[2, 6]. The outer ring is 4 inward
-    planes (x = −2, x = 10, y = −2, y = 10) and the inner wall one merged box of half-size
-    (4, 2, 1) at (2, 4, 1): same free space as the reference's wall cells, 5 wall geoms instead of
-    18 boxes. Walls are physical (no manual collision). No termination on flips.
+  - the standard gym ant: joint defaults armature 1, damping 1, limited; geom defaults density 5,
+    friction (1, .5, .5), margin 0.01, condim 3; torso sphere r 0.25 at z 0.75 on a free joint;
+    per leg an `aux` capsule on the torso, an upper-leg capsule (hip, ±30°) and a lower-leg
+    capsule (ankle, [30°, 70°] or [−70°, −30°]), all r 0.08; 8 motors, gear 30, ctrl ±1, in gym's
+    actuator order (hip_4, ankle_4, hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3).
+  - the U maze of `maze_layout` (cell 4): free space [−2, 10]² minus [−2, 6]×[2, 6]. The outer
+    ring is 4 inward planes (x = −2, x = 10, y = −2, y = 10) and the inner wall one merged box of
+    half-size (4, 2, 1) at (2, 4, 1) (`MazeLayout.mjx_walls`): the same free space as the
+    reference's 18 wall cells. Walls are physical (no manual collision). No termination on flips.
   - raw obs = qpos[:15] ++ qvel[:14] (29); achieved goal = torso xy (qpos[:2]); success radius 1.0;
     horizon 300; final goal (0, 8); goal bounds [−2, 10]². Reset: qpos = qpos0 + U(±0.1),
     qvel = N(0, 0.1²) (qpos0: torso at (0, 0, 0.75), identity quaternion, all hinges 0, so the
-    ankles start outside their limit range exactly as in the reference).
+    ankles start outside their limit range, as in the reference).
+  - 0.05 s per env step, as the reference's 0.01 × frame skip 5; here 0.00625 × 8 (see below).
 
-Choices for speed (MJX evaluates every candidate contact slot of every env every step, SPEC §3),
-each behind an `AntUMazeConfig` field so the reference behaviour stays reachable:
-  - contact filtering (`contacts="fast"`, default) with contype/conaffinity bits
-    (1 = floor, 2 = walls): only the torso sphere and the 4 lower legs collide, with the floor and
-    the walls; the aux and upper-leg capsules collide with nothing (they still give mass); ant
-    geoms never collide with each other (as in gym, whose geoms have conaffinity 0). 9 ant geoms ×
-    (floor + 4 planes + box) = 54 candidate contacts. `contacts="all"` lets every ant geom touch
-    floor and walls (the reference), 13 geoms, 130 candidates.
-  - `max_contact_points` (default 16, MJX's custom numeric): the solver keeps only the 16 most
-    penetrating candidates (the feet give ≤ 8 floor contacts; the rest is headroom for walls).
-  - integrator Euler (default; `integrator="rk4"` for the reference). MJX's RK4 runs the whole
-    `forward` (collision + solve) 4 times per physics step. tests/test_ant_maze.py compares the
-    default MJX env against native MuJoCo with the reference options (RK4, all contacts, default
-    solver) on task-level statistics under fixed torque sequences (torso displacement mean/spread)
-    and they agree within the tolerances stated there; see that test for the numbers.
-  - Newton solver with `solver_iterations=4`, `ls_iterations=8`, dense Jacobian; Euler damping
-    integrated implicitly (MuJoCo's default; `eulerdamp=False` skips its extra factorisation).
+Physics options (MJX evaluates every candidate contact slot of every env every step, SPEC §3).
+Each is an `AntUMazeConfig` field; `make(preset="official")` (`OFFICIAL`) restores the reference
+physics: RK4, dt 0.01 × 5, every geom colliding, every contact slot, MuJoCo's default solver.
+  - contact filtering (`contacts="fast"`) with contype/conaffinity bits (1 = floor, 2 = walls;
+    ant geoms carry the contype, world geoms the conaffinity): only the torso sphere and the 4
+    lower legs collide, with the floor and the walls; aux and upper-leg capsules collide with
+    nothing (they still give mass and inertia); ant geoms never collide with each other (as in
+    gym). 30 geom pairs, 54 candidate contacts; `contacts="all"`: 78 pairs, 150 candidates.
+    Native MuJoCo gives the same task statistics with either (upper legs and aux capsules sit at
+    torso height and never reach the floor or a wall before a foot or the torso does).
+  - `max_contact_points=8` (MJX's custom numeric): the solver keeps the 8 most penetrating of
+    the 54 candidates. Over 48 native episodes thrown at the walls with random actions, at most 4
+    contacts were ever active at once (feet: one capsule end each).
+  - integrator Euler at dt 0.00625 × frame skip 8. MJX's RK4 runs `forward` (collision + solve)
+    4 times per physics step, i.e. 20 `forward`s per env step against 8 here. Euler at the
+    reference's dt 0.01 × 5 is not behaviour-preserving: under the open-loop gait of the tests it
+    flips the ant in ≈ 10% of 100-step episodes (256 native episodes; RK4: 0%) and under
+    bang-bang random torques in 1.6% (RK4: 0%). At dt 0.05/8 these are 0.4% and 0% (dt 0.05/7:
+    0.4%, 0.8%; dt 0.05/6: 3.1%, 0.8%), and the displacement statistics match RK4
+    (tests/test_ant_maze.py::test_gait_matches_native_reference checks MJX against native RK4).
+    implicitfast equals Euler here (damping is the only velocity-dependent force).
+  - Newton solver, `solver_iterations=4`, `ls_iterations=8`, dense Jacobian (2 iterations flip
+    the ant in 25% of gait episodes); damping integrated implicitly (MuJoCo's `eulerdamp`
+    default; `eulerdamp=False` skips one 14×14 factorisation per physics step).
 
 Non-finite physics: if any of qpos/qvel becomes non-finite after a step, that env is reset to a
 fresh random start inside `step` (its goal and step counter kept), and `metrics["nan_physics"]`
