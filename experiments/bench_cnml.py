@@ -169,12 +169,13 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
     args = ap.parse_args(argv)
 
-    if args.quick:
-        args.hidden, args.pool, args.repeats = 64, 128, 2
-        args.queries = "260,1000"
-        args.precisions = "highest,default"
-        args.naive_chunk, args.fast_chunk = 32, 512
-        args.torch_loop_max_q, args.torch_vmap_max_q = 260, 1000
+    if args.quick:  # tiny sizes, except where a flag was given explicitly
+        for name, val in (("hidden", 64), ("pool", 128), ("repeats", 2), ("queries", "260,1000"),
+                          ("precisions", "highest,default"), ("naive_chunk", 32),
+                          ("fast_chunk", 512), ("torch_loop_max_q", 260),
+                          ("torch_vmap_max_q", 1000)):
+            if getattr(args, name) == ap.get_default(name):
+                setattr(args, name, val)
         n_outer, n_points = 63, 64
     else:
         n_outer, n_points = 1023, 512
