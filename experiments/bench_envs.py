@@ -3,6 +3,7 @@
     python -m experiments.bench_envs                       # point mazes, 4096/32768/131072 envs
     python -m experiments.bench_envs --quick               # CPU smoke run (tiny sizes)
     python -m experiments.bench_envs --envs PointUMaze,AntUMaze --batch 131072 --steps 200
+    python -m experiments.bench_envs --envs PointUMaze --set max_contact_points=-1   # ablation
 
 For each env and batch size: one jitted program resets the batch and scans `--steps` env steps
 with uniform random actions inside the action box, drawn inside the scan. Reported: compile
@@ -13,6 +14,7 @@ time (lower + compile, no execution) and the best of `--repeats` timed execution
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
 import os
 import sys
@@ -48,8 +50,10 @@ def make_program(env: envs_mjx.GoalEnv, batch: int, steps: int):
     return jax.jit(run)
 
 
-def bench_one(name: str, batch: int, steps: int, repeats: int) -> dict:
-    env = envs_mjx.make(name)
+def bench_one(
+    name: str, batch: int, steps: int, repeats: int, overrides: dict | None = None
+) -> dict:
+    env = envs_mjx.make(name, **(overrides or {}))
     fn = make_program(env, batch, steps)
     key = jax.random.key(0)
     t0 = time.perf_counter()
@@ -69,6 +73,7 @@ def bench_one(name: str, batch: int, steps: int, repeats: int) -> dict:
         "run_s": round(best, 4),
         "steps_per_s": batch * steps / best,
         "device": str(jax.devices()[0].platform),
+        "overrides": " ".join(f"{k}={v!r}" for k, v in (overrides or {}).items()),
     }
 
 
@@ -80,7 +85,23 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--repeats", type=int, default=3, help="timed runs; the best counts")
     p.add_argument("--csv", default="build/bench_envs.csv", help="CSV output path")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="env config override for every env (VALUE a Python literal); repeatable",
+    )
     args = p.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep:
+            p.error(f"--set {item!r} must be KEY=VALUE")
+        try:
+            overrides[key.strip()] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            overrides[key.strip()] = value  # a bare string
 
     names = [n.strip() for n in args.envs.split(",") if n.strip()]
     unknown = [n for n in names if n not in envs_mjx.names()]
@@ -96,14 +117,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if args.quick:
         batches, steps, repeats = [min(b, 64) for b in batches[:1]], min(steps, 20), 2
 
-    print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
+    print(f"devices: {jax.devices()}  jax {jax.__version__}  overrides: {overrides}", flush=True)
     rows = []
     header = f"{'env':<20} {'batch':>8} {'steps':>6} {'compile_s':>10} {'steps/s':>14}"
     print(header)
     print("-" * len(header))
     for name in names:
         for b in batches:
-            row = bench_one(name, b, steps, repeats)
+            row = bench_one(name, b, steps, repeats, overrides)
             rows.append(row)
             print(
                 f"{row['env']:<20} {row['batch']:>8} {row['steps']:>6} "

@@ -523,6 +523,12 @@ def test_euler_matches_reference_physics_outcomes(name, ro):
             run(key, goals[:n], actions[:, :n], jnp.ones(n, bool), wps[:n])
         )
     s_fast, s_ref = out["fast"][2], out["ref"][2]
-    assert s_fast.any(0).all() and s_ref.any(0).all()
     gap = np.abs(s_fast.argmax(0).astype(float) - s_ref.argmax(0))
+    vel = {k: float(np.abs(v[3][..., 3:6]).mean()) for k, v in out.items()}
+    print(
+        f"\n{name}: success fast {s_fast.any(0).mean():.3f} ref {s_ref.any(0).mean():.3f}; "
+        f"first-success step fast {s_fast.argmax(0).mean():.2f} ref {s_ref.argmax(0).mean():.2f}, "
+        f"mean |gap| {gap.mean():.3f}; mean |velocity| {vel}"
+    )
+    assert s_fast.any(0).all() and s_ref.any(0).all()
     assert gap.mean() <= 0.25, gap
