@@ -307,6 +307,20 @@ def test_invalid_entries_in_graph_and_forbidden():
     assert value(finite, res_h.cols) == pytest.approx(oracle(finite), abs=1e-5)
 
 
+def test_unavoidable_forbidden_pairs_keep_real_costs_precise():
+    # Only K - 1 finite candidates: one goal must take a forbidden pair; the rest must still
+    # be matched optimally on the real costs.
+    c = make("uniform", K, N, seed=12)
+    c[:, K - 1:] = np.inf
+    penal = np.where(np.isfinite(c), c, 1e3).astype(np.float32)
+    for method in ("auction", "hungarian", "scipy"):
+        res = M.assign(c, method)
+        check_valid(res, K, N)
+        cols = np.asarray(res.cols)
+        assert np.sum(cols >= K - 1) == 1 and not np.isfinite(float(res.total_cost))
+        assert value(penal, cols) - oracle(penal) <= 1e-4 * K
+
+
 # ----- sinkhorn ----------------------------------------------------------------------------------
 
 

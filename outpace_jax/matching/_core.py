@@ -93,7 +93,8 @@ def sanitize(cost: jax.Array) -> tuple[jax.Array, jax.Array]:
 class Prepared:
     """Row-shifted, clipped, range-normalised problem shared by the iterative backends.
 
-    cs: [K, N] sanitised original cost (forbidden = +inf); cn: [K, N] normalised cost in [0, 1];
+    cs: [K, N] sanitised original cost (forbidden = +inf); cn: [K, N] normalised cost, finite
+    entries in [0, 1], forbidden ones above every finite assignment's total;
     rowmin: [K]; scale: [] (cost units per normalised unit); n_invalid, n_forbidden: [] int32;
     topk_cols: [K] the candidates with the K smallest goal-averaged costs (a feasible answer);
     topk_prices: [N] normalised prices certifying topk_cols when rows are equal up to a constant.
@@ -113,10 +114,12 @@ def prepare(cost: jax.Array) -> Prepared:
     """Sanitise, subtract row minima, clip, normalise by R (see below), build the top-K answer.
 
     Row offsets do not change which assignment is optimal, so every row is shifted to min 0.
-    The scale R is the finite cost range, but at most 2 x the cost T of the feasible top-K
-    answer: an entry above T can be in no assignment that beats it, so entries are clipped to
-    2T (forbidden ones too) without changing the optimum, and huge sentinel entries (masked
-    slots) no longer swamp the float32 resolution of the real costs.
+    The scale R is the finite cost range, but at most 2 x the cost T of the top-K answer when
+    that is finite: an entry above T can be in no assignment that beats it, so entries are
+    clipped to 2T without changing the optimum. Forbidden (+inf) pairs become a normalised
+    cost that every finite assignment beats. Pass +inf, not a big sentinel, for masked
+    pairs: a sentinel that some goal cannot avoid sets R itself and swamps the float32
+    resolution of the real costs.
     """
     k, n = cost.shape
     cs, n_invalid = sanitize(cost)
@@ -131,11 +134,18 @@ def prepare(cost: jax.Array) -> Prepared:
     b = jnp.mean(s_fill, axis=0)
     _, top = jax.lax.top_k(-b, k)
     top = top.astype(jnp.int32)
-    t_feas = jnp.sum(s_fill[jnp.arange(k), top])
-    scale = jnp.minimum(rng, 2.0 * t_feas)
+    t_feas = jnp.sum(s[jnp.arange(k), top])  # +inf when top-K needs a forbidden pair
+    feasible = jnp.isfinite(t_feas)
+    scale = jnp.where(feasible, jnp.minimum(rng, 2.0 * t_feas), rng)
     scale = jnp.where(scale > 0, scale, jnp.maximum(rng, 1.0))
-    cn = jnp.minimum(s_fill, scale) / scale
-    bn = b / scale
+    # Forbidden pairs must lose to every finite assignment: above 2T when the top-K answer is
+    # a finite witness, else above K x (largest entry).
+    # When some goals cannot avoid one, every forbidden pair gets the same cost in original
+    # units, so the goals that take them are the ones whose finite options cost most.
+    forbid = jnp.where(feasible, jnp.maximum(2.0 * t_feas / scale, 1.0),
+                       k + 1.0 + (jnp.max(rowmin) - rowmin) / scale)
+    cn = jnp.where(fin, jnp.minimum(s, scale) / scale, jnp.broadcast_to(forbid, (k,))[:, None])
+    bn = jnp.minimum(b, scale) / scale
     tau = bn[top[-1]]
     prices = jnp.maximum(tau - bn, 0.0)
     return Prepared(cs=cs, cn=cn, rowmin=rowmin, scale=scale, n_invalid=n_invalid,

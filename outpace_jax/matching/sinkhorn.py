@@ -15,9 +15,6 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 from jax import lax
-from ott.geometry import geometry
-from ott.problems.linear import linear_problem
-from ott.solvers.linear import sinkhorn as ott_sinkhorn
 
 from outpace_jax.matching import _core
 from outpace_jax.matching.auction import auction_solve
@@ -44,6 +41,11 @@ def greedy_round(plan: jax.Array) -> jax.Array:
 @partial(jax.jit, static_argnames=("max_iterations", "rounding", "sparse"))
 def _sinkhorn_impl(cost, epsilon, threshold, tolerance, max_rounds, *, max_iterations,
                    rounding, sparse):
+    # Imported here: ott pulls in jaxopt, slow to import and unneeded by the other backends.
+    from ott.geometry import geometry
+    from ott.problems.linear import linear_problem
+    from ott.solvers.linear import sinkhorn as ott_sinkhorn
+
     k, n = cost.shape
     pr = _core.prepare(cost)
     c = pr.cn * pr.scale  # row-shifted, clipped, finite: same optimum, cost units
