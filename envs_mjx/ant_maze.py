@@ -28,17 +28,27 @@ physics: RK4, dt 0.01 × 5, every geom colliding, every contact slot, MuJoCo's d
     torso height and never reach the floor or a wall before a foot or the torso does).
   - `max_contact_points=8` (MJX's custom numeric): the solver keeps the 8 most penetrating of
     the 54 candidates. Over 48 native episodes thrown at the walls with random actions, at most 4
-    contacts were ever active at once (feet: one capsule end each).
+    contacts were ever active at once (feet: one capsule end each). On the shared 2-core CPU
+    (64 envs) the 8 slots run ≈ 4.7× faster than all 54 (651 vs 138 env steps/s).
   - integrator Euler at dt 0.00625 × frame skip 8. MJX's RK4 runs `forward` (collision + solve)
-    4 times per physics step, i.e. 20 `forward`s per env step against 8 here. Euler at the
-    reference's dt 0.01 × 5 is not behaviour-preserving: under the open-loop gait of the tests it
-    flips the ant in ≈ 10% of 100-step episodes (256 native episodes; RK4: 0%) and under
-    bang-bang random torques in 1.6% (RK4: 0%). At dt 0.05/8 these are 0.4% and 0% (dt 0.05/7:
-    0.4%, 0.8%; dt 0.05/6: 3.1%, 0.8%), and the displacement statistics match RK4
+    4 times per physics step, i.e. 20 `forward`s per env step against 8 here (CPU, 64 envs:
+    RK4 0.01×5 with the fast contacts 270 env steps/s, the default 651). Euler at the
+    reference's dt 0.01 × 5 does not keep behaviour: it flips the ant (no termination, so the
+    episode is lost). Flip rates, native MuJoCo, 128 episodes × 300 env steps, under the open-loop
+    gait of the tests / under bang-bang random torques:
+        reference (RK4 0.01×5, all contacts, 100 iterations)   0.8% / 1.6%
+        RK4 0.01×5, these contacts and solver options          2.3% / 0.8%
+        Euler 0.01×5                                            35%  / 7.8%
+        Euler 0.05/7 × 7                                       3.9% / 1.6%
+        Euler 0.05/8 × 8 (default)                             3.1% / 0.8%
+        Euler 0.05/8 × 8, eulerdamp off                        3.9% / 1.6%
+        Euler 0.05/8 × 8, ls_iterations 4                      4.7% / 0.8%
+        Euler 0.05/8 × 8, 3 Newton iterations                  7.8% / 0.8%
+    and the displacement statistics of the default match the reference's
     (tests/test_ant_maze.py::test_gait_matches_native_reference checks MJX against native RK4).
     implicitfast equals Euler here (damping is the only velocity-dependent force).
   - Newton solver, `solver_iterations=4`, `ls_iterations=8`, dense Jacobian (2 iterations flip
-    the ant in 25% of gait episodes); damping integrated implicitly (MuJoCo's `eulerdamp`
+    the ant in 25% of 100-step gait episodes); damping integrated implicitly (MuJoCo's `eulerdamp`
     default; `eulerdamp=False` skips one 14×14 factorisation per physics step).
 
 Non-finite physics: if any of qpos/qvel becomes non-finite after a step, that env is reset to a
