@@ -166,8 +166,11 @@ def loss(state: PotentialState, params, batch: Batch, noise: jax.Array):
     -> (loss [], metrics)."""
     hp, cfg, g = state.hparams, state.config, state.goal_size
     target = batch.goal + hp.target_noise * noise
-    f = lambda a: _members(cfg, g, params, a, batch.goal)  # [E, B]
-    f_s, f_next, f_goal = f(batch.ag), f(batch.next_ag), f(target)
+    # one forward pass over [s; s′; s_g] (3B rows) instead of three
+    b = batch.goal.shape[0]
+    f_all = _members(cfg, g, params, jnp.concatenate([batch.ag, batch.next_ag, target], 0),
+                     jnp.concatenate([batch.goal] * 3, 0))  # [E, 3B]
+    f_s, f_next, f_goal = f_all[:, :b], f_all[:, b:2 * b], f_all[:, 2 * b:]
     gap = jnp.abs(f_next - f_s)
     penalty = jnp.mean(jnp.square(jnp.maximum(gap - hp.bound, 0.0)), axis=1)  # [E]
     w = jnp.mean(f_next, axis=1) - jnp.mean(f_goal, axis=1)  # [E]
