@@ -290,3 +290,22 @@ def test_success_flag_and_reward(env, wall_traj, gait_traj):
     ag = one.info["achieved_goal"]
     assert float(env.with_goal(one, ag + jnp.array([0.0, 0.999])).info["success"]) == 1.0
     assert float(env.with_goal(one, ag + jnp.array([0.0, 1.001])).info["success"]) == 0.0
+
+
+def test_auto_reset_keeps_structure(env, reset_fn):
+    """base.auto_reset mixes fresh starts into a batch: the extra info/metrics keys line up."""
+    goals = jnp.zeros((E, 2))
+    state = reset_fn(_keys(3), goals)
+    state = state.replace(
+        done=jnp.arange(E, dtype=jnp.float32) % 2,
+        metrics={**state.metrics, "nan_physics": jnp.ones((E,))},
+    )
+    new_goals = jnp.full((E, 2), 5.0)
+    out = jax.jit(lambda s, k, g: envs_mjx.auto_reset(env, s, k, g))(
+        state, jax.random.key(4), new_goals
+    )
+    odd = np.arange(E) % 2 == 1
+    np.testing.assert_array_equal(np.asarray(out.info["goal"])[odd], 5.0)
+    np.testing.assert_array_equal(np.asarray(out.info["goal"])[~odd], 0.0)
+    np.testing.assert_array_equal(np.asarray(out.metrics["nan_physics"]), (~odd).astype(float))
+    assert out.info["rng"].dtype == jnp.uint32 and out.info["rng"].shape == (E, 2)
