@@ -240,6 +240,16 @@ def test_vmap_equals_loop():
                                                         abs=1e-7)
 
 
+def test_vmap_over_hyperparameters():
+    c = make("uniform", K, N, seed=6)
+    tols = jnp.asarray([1e-2, 1e-4])
+    out = jax.vmap(lambda t: M.assign(c, "auction", tolerance=t, eps_init=0.5 * t + 0.1))(tols)
+    for b in range(2):
+        one = M.assign_auction(c, tolerance=float(tols[b]), eps_init=0.5 * float(tols[b]) + 0.1)
+        np.testing.assert_array_equal(np.asarray(out.cols[b]), np.asarray(one.cols))
+        assert value(c, out.cols[b]) - oracle(c) <= float(out.gap_bound[b]) + 1e-6
+
+
 def test_changing_eps_does_not_recompile():
     c = make("uniform", K, N, seed=5)
     M.assign_auction(c)

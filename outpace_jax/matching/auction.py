@@ -18,6 +18,7 @@ eps_final = max(tolerance / K, 2^-22) (float32 cannot resolve finer price steps 
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import NamedTuple
 
@@ -128,6 +129,111 @@ def _phase_end(cn, st: _State, lam, eps_final, tol, theta):
                        eps=jnp.where(done, st.eps, eps_next), phases=st.phases + 1)
 
 
+def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, sparse):
+    """The auction on a batch: cn [B, K, N], p0 [B, N], obj0 [B, K], the rest [B].
+
+    Per-problem arithmetic is vmapped; the control flow is global, so whether a round sweeps
+    all rows or gathers the few bidders is decided for the whole batch (a plain vmap would
+    turn that lax.cond into a select and always pay for the dense sweep). A problem with no
+    bidders is a no-op in a round, and finished problems are frozen at phase ends.
+    """
+    bsz, k, n = cn.shape
+    eps_final = jnp.maximum(tolerance / k, EPS_FLOOR)
+    ar_k = jnp.arange(k, dtype=jnp.int32)
+    own0 = jax.vmap(lambda o: jnp.full(n, k, jnp.int32).at[o].set(ar_k, mode="drop"))(obj0)
+    st0 = _State(
+        p=p0.astype(jnp.float32), obj=obj0.astype(jnp.int32), own=own0,
+        eps=jnp.maximum(eps_init.astype(jnp.float32), eps_final),
+        rounds=jnp.zeros(bsz, jnp.int32), rev_rounds=jnp.zeros(bsz, jnp.int32),
+        phases=jnp.zeros(bsz, jnp.int32),
+        gap=jnp.where(done0, 0.0, jnp.inf).astype(jnp.float32),
+        done=done0, capped=jnp.zeros(bsz, bool))
+    sp_rows = min(sparse, k)
+    sp_cols = min(sparse, n)
+    vfwd = jax.vmap(_forward_round)
+    vrev = jax.vmap(_reverse_round)
+
+    def fwd_active(st):
+        return (st.obj == n) & ((st.rounds < max_rounds) & ~st.done)[:, None]
+
+    def fwd_dense(st, act):
+        return vfwd(cn, st, cn, jnp.broadcast_to(ar_k, (bsz, k)), act)
+
+    def fwd_sparse(st, act):
+        idx = jax.vmap(lambda a: jnp.nonzero(a, size=sp_rows, fill_value=k)[0])(act)
+        idx = idx.astype(jnp.int32)
+        rows = jnp.take_along_axis(cn, jnp.minimum(idx, k - 1)[:, :, None], axis=1)
+        return vfwd(cn, st, rows, idx, idx < k)
+
+    def fwd_body(st):
+        act = fwd_active(st)
+        nb = jnp.sum(act, axis=1)
+        if sparse > 0 and sp_rows < k:
+            new = lax.cond(jnp.max(nb) <= sp_rows, fwd_sparse, fwd_dense, st, act)
+        else:
+            new = fwd_dense(st, act)
+        return new._replace(rounds=st.rounds + (nb > 0))
+
+    def phase(st):
+        st_in = st
+        st = lax.while_loop(lambda s: jnp.any(fwd_active(s)), fwd_body, st)
+        lam = jnp.min(jnp.where(st.own < k, st.p, jnp.inf), axis=1)
+
+        def rev_active(st):
+            ok = (st.rounds < max_rounds) & ~st.done & jnp.all(st.obj < n, axis=1)
+            return (st.own == k) & (st.p > lam[:, None]) & ok[:, None]
+
+        def rev_dense(st, act):
+            return vrev(cn, st, lam, cn, jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32),
+                                                          (bsz, n)), act)
+
+        def rev_sparse(st, act):
+            idx = jax.vmap(lambda a: jnp.nonzero(a, size=sp_cols, fill_value=n)[0])(act)
+            idx = idx.astype(jnp.int32)
+            cols = jnp.take_along_axis(cn, jnp.minimum(idx, n - 1)[:, None, :], axis=2)
+            return vrev(cn, st, lam, cols, idx, idx < n)
+
+        def rev_body(st):
+            act = rev_active(st)
+            nb = jnp.sum(act, axis=1)
+            if sparse > 0 and sp_cols < n:
+                new = lax.cond(jnp.max(nb) <= sp_cols, rev_sparse, rev_dense, st, act)
+            else:
+                new = rev_dense(st, act)
+            busy = nb > 0
+            return new._replace(rounds=st.rounds + busy, rev_rounds=st.rev_rounds + busy)
+
+        if n > k:
+            st = lax.while_loop(lambda s: jnp.any(rev_active(s)), rev_body, st)
+        st = st._replace(capped=st.rounds >= max_rounds)
+        new = jax.vmap(_phase_end)(cn, st, lam, eps_final, tolerance, theta)
+        frozen = st_in.done
+        return jax.tree.map(
+            lambda a, b: jnp.where(frozen.reshape(frozen.shape + (1,) * (a.ndim - 1)), a, b),
+            st_in, new)
+
+    st = lax.while_loop(lambda s: jnp.any(~s.done), phase, st0)
+    return st, eps_final
+
+
+@functools.cache
+def _solver(sparse: int):
+    @jax.custom_batching.custom_vmap
+    def solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds):
+        args = (cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds)
+        out = _solve_batched(*(a[None] for a in args), sparse)
+        return jax.tree.map(lambda x: x[0], out)
+
+    @solve.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
+                for a, b in zip(args, in_batched, strict=True)]
+        out = _solve_batched(*args, sparse)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return solve
+
+
 @partial(jax.jit, static_argnames=("sparse",))
 def auction_solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, *, sparse=32):
     """Core auction on a normalised cost cn [K, N] in [0, 1] (no NaN/inf), K <= N, N >= 2.
@@ -135,77 +241,15 @@ def auction_solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, *
     p0 [N] initial prices, obj0 [K] initial candidates (N = unassigned; must be consistent and
     distinct), done0 [] skip everything, eps_init / tolerance (total normalised gap) / theta /
     max_rounds traced scalars. sparse: static; rounds with <= sparse bidders gather only those
-    rows (columns) instead of sweeping the whole matrix (0: always dense).
+    rows (columns) instead of sweeping the whole matrix (0: always dense). Under vmap the
+    batch is solved together (custom_vmap) with that choice made for the whole batch.
     Returns (state, eps_final).
     """
-    k, n = cn.shape
-    eps_final = jnp.maximum(tolerance / k, EPS_FLOOR)
-    own0 = jnp.full(n, k, jnp.int32).at[obj0].set(jnp.arange(k, dtype=jnp.int32), mode="drop")
-    st0 = _State(
-        p=p0.astype(jnp.float32), obj=obj0.astype(jnp.int32), own=own0,
-        eps=jnp.maximum(jnp.asarray(eps_init, jnp.float32), eps_final),
-        rounds=jnp.int32(0), rev_rounds=jnp.int32(0), phases=jnp.int32(0),
-        gap=jnp.where(done0, 0.0, jnp.inf).astype(jnp.float32),
-        done=jnp.asarray(done0), capped=jnp.asarray(False))
-    sp_rows = min(sparse, k)
-    sp_cols = min(sparse, n)
-
-    def fwd_dense(st):
-        ar = jnp.arange(k, dtype=jnp.int32)
-        return _forward_round(cn, st, cn, ar, st.obj == n)
-
-    def fwd_sparse(st):
-        idx = jnp.nonzero(st.obj == n, size=sp_rows, fill_value=k)[0].astype(jnp.int32)
-        rows = cn[jnp.minimum(idx, k - 1)]
-        return _forward_round(cn, st, rows, idx, idx < k)
-
-    def fwd_cond(st):
-        return jnp.any(st.obj == n) & (st.rounds < max_rounds)
-
-    def fwd_body(st):
-        if sparse > 0 and sp_rows < k:
-            nb = jnp.sum(st.obj == n)
-            st = lax.cond(nb <= sp_rows, fwd_sparse, fwd_dense, st)
-        else:
-            st = fwd_dense(st)
-        return st._replace(rounds=st.rounds + 1)
-
-    def rev_mask(st, lam):
-        return (st.own == k) & (st.p > lam)
-
-    def phase(st):
-        st = lax.while_loop(fwd_cond, fwd_body, st)
-        lam = jnp.min(jnp.where(st.own < k, st.p, jnp.inf))
-
-        def rev_dense(st):
-            ar = jnp.arange(n, dtype=jnp.int32)
-            return _reverse_round(cn, st, lam, cn, ar, rev_mask(st, lam))
-
-        def rev_sparse(st):
-            idx = jnp.nonzero(rev_mask(st, lam), size=sp_cols, fill_value=n)[0]
-            idx = idx.astype(jnp.int32)
-            cols = cn[:, jnp.minimum(idx, n - 1)]
-            return _reverse_round(cn, st, lam, cols, idx, idx < n)
-
-        def rev_cond(st):
-            return (jnp.any(rev_mask(st, lam)) & (st.rounds < max_rounds)
-                    & jnp.all(st.obj < n))
-
-        def rev_body(st):
-            if sparse > 0 and sp_cols < n:
-                nb = jnp.sum(rev_mask(st, lam))
-                st = lax.cond(nb <= sp_cols, rev_sparse, rev_dense, st)
-            else:
-                st = rev_dense(st)
-            return st._replace(rounds=st.rounds + 1, rev_rounds=st.rev_rounds + 1)
-
-        if n > k:
-            st = lax.while_loop(rev_cond, rev_body, st)
-        st = st._replace(capped=st.rounds >= max_rounds)
-        return _phase_end(cn, st, lam, eps_final, tolerance, theta)
-
-    st = lax.while_loop(lambda s: ~s.done, phase, st0)
-    return st, eps_final
+    args = (cn.astype(jnp.float32), jnp.asarray(p0, jnp.float32), jnp.asarray(obj0, jnp.int32),
+            jnp.asarray(done0, bool), jnp.asarray(eps_init, jnp.float32),
+            jnp.asarray(tolerance, jnp.float32), jnp.asarray(theta, jnp.float32),
+            jnp.asarray(max_rounds, jnp.int32))
+    return _solver(int(sparse))(*args)
 
 
 def _complete(obj, own, k, n):
