@@ -27,9 +27,20 @@ model's choices):
   per-cell boxes, arrow collisions, default solver) and checks that success and the
   first-success step agree.
 - Solver: Newton, 4 iterations, 8 line-search iterations, dense Jacobian, eulerdamp off (there is
-  no joint damping, so eulerdamp would do nothing but cost). `max_contact_points` = 4 keeps the
-  deepest 4 contacts (floor + up to 3 walls at once, which is all a sphere of radius 0.5 can
-  touch in a 4-unit corridor).
+  no joint damping, so eulerdamp would do nothing but cost). `max_contact_points` = 3 keeps the
+  deepest 3 contacts: the floor and at most 2 walls (a corner) are all that a sphere of
+  diameter 1 can touch in a 4-unit corridor, even pushed 1.1 deep into one wall by a kinematic
+  move. It shrinks the constraint problem from 6–8 contacts (U–Spiral) to 3.
+
+Measured on 2 shared CPU cores (256 envs × 50 steps, `experiments/bench_envs.py --set ...`),
+env steps/s U / Spiral: default 37k / 33k; max_contact_points 4: 34k / 30k; no cap: 27k / 22k;
+no floor contact: no gain; walls="cells": 25k / 20k; integrator="rk4": 9.0k / 8.6k.
+
+Faithfulness (slow test above, 32 scripted episodes per maze): success 32/32 under both physics,
+first-success steps identical (U 33, N 59, Spiral 83; mean gap 0). Not reproduced: states in
+wall-pushing episodes, where the physics step meets a deep contact before the manual check
+pulls the point back; there the mean |velocity| in the observation is ≈ 3.9 (fast) vs ≈ 1.6
+(reference) in the U maze, most of it from the merged wall geometry (walls="cells": 2.3).
 """
 
 from __future__ import annotations
@@ -79,7 +90,7 @@ class PointMazeConfig:
     floor_contact: bool = True
     solver_iterations: int = 4  # reference (MuJoCo default): 100
     ls_iterations: int = 8  # reference (MuJoCo default): 50
-    max_contact_points: int = 4  # −1: no cap (reference)
+    max_contact_points: int = 3  # −1: no cap (reference)
     eulerdamp: bool = False
     wall_radius: float = 0.4  # manual check: lines this far outside the wall faces
     restitution: float = 0.8

@@ -532,3 +532,18 @@ def test_euler_matches_reference_physics_outcomes(name, ro):
     )
     assert s_fast.any(0).all() and s_ref.any(0).all()
     assert gap.mean() <= 0.25, gap
+    # Wall-pushing open-loop episodes: states diverge (contact velocities differ), but both
+    # physics keep the point out of the walls; the figures are printed for the record.
+    agg = {}
+    for tag, env in (("fast", env_fast), ("ref", env_ref)):
+        agg[tag] = jax.device_get(
+            ro.fn(name, env)(key, goals[:n], actions[:, :n], jnp.zeros(n, bool), wps[:n])
+        )
+        assert np.all(np.asarray(env.is_free(jnp.asarray(agg[tag][1]), margin=0.35)))
+    d = np.linalg.norm(agg["fast"][1] - agg["ref"][1], axis=-1)
+    vel = {k: float(np.abs(v[3][..., 3:6]).mean()) for k, v in agg.items()}
+    vmax = {k: float(np.abs(v[3][..., 3:6]).max()) for k, v in agg.items()}
+    print(
+        f"{name} wall-pushing: |Δxy| after 10 steps {d[9].mean():.3f}, at the end "
+        f"{d[-1].mean():.3f}; mean |velocity| {vel}; max |velocity| {vmax}"
+    )
