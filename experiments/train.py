@@ -29,6 +29,7 @@ class Args(TrainConfig):
 
     demo: bool = False  # the short CPU demo of `make train` (small nets, 40k env steps)
     resume: str | None = None  # run directory to continue from its latest checkpoint
+    time_limit_s: float | None = None  # stop early (checkpoint, eval, plots) after this long
 
 
 def config_of(args: Args) -> TrainConfig:
@@ -82,8 +83,9 @@ class Logger:
 
 
 def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
-          progress: bool = True) -> dict:
-    """Run `config` to its budget; returns the last metrics. Writes everything to run_dir."""
+          progress: bool = True, time_limit_s: float | None = None) -> dict:
+    """Run `config` to its budget (or `time_limit_s` of wall-clock, whichever comes first);
+    returns the final metrics. Writes everything to run_dir."""
     config = resolve(config)
     run_dir = run_dir or config.run_dir or default_run_dir(config)
     os.makedirs(run_dir, exist_ok=True)
@@ -118,9 +120,12 @@ def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
         bar.set_postfix(success=f"{eval_success:.2f}",
                         curr=f"{record['train/curriculum_success']:.2f}",
                         sps=f"{steps / max(record['wall_s'], 1e-9):.0f}")
-        if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1:
+        out_of_time = time_limit_s is not None and record["wall_s"] > time_limit_s
+        if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             checkpoint.save(run_dir, steps, state, {"round": r + 1, "config": config})
             last_ckpt = steps
+        if out_of_time:
+            break
     bar.close()
     final = {**last, **scalars(runner.evaluate(state)), "run_dir": run_dir}
     log.write({k: v for k, v in final.items() if k != "run_dir"} | {"final": True})
@@ -134,7 +139,8 @@ def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
 def main() -> None:
     args = tyro.cli(Args)
     config = config_of(args)
-    out = train(config, run_dir=args.resume or args.run_dir, resume=args.resume is not None)
+    out = train(config, run_dir=args.resume or args.run_dir, resume=args.resume is not None,
+                time_limit_s=args.time_limit_s)
     print(f"result: env={config.env} env_steps={out['env_steps']} "
           f"eval/success_rate={out['eval/success_rate']:.2f} wall_s={out['wall_s']:.0f} "
           f"(logs, checkpoints and plots in {out['run_dir']})")

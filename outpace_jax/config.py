@@ -127,7 +127,7 @@ class TrainConfig:
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
     cnml_first_epochs: int = 3
     cnml_points: int = 512  # points per epoch → 2·points tasks
-    cnml_outer_points: int = 1024  # per class in the outer set
+    cnml_outer_points: int = 1023  # per class in the outer set (SPEC: 1023 + the query)
     cnml_second_order: bool = True
     num_outcomes: int = 100  # |G+| examples
     outcome_noise_law: Literal["uniform", "normal"] | None = None

@@ -123,14 +123,13 @@ def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: 
     the valid ones (a trajectory may then serve twice).
     """
     k = cost.shape[0]
-    big = jnp.asarray(1e6, cost.dtype)
-    cost = jnp.where(valid[None, :, None], cost, big)
     best_s = jnp.argmin(cost, axis=-1)  # [K, P]
     traj_cost = jnp.min(cost, axis=-1)  # [K, P]
-    res = matching.assign(traj_cost, method=method)
+    # +inf marks a forbidden pair for the matchers (a finite sentinel would set their scale).
+    res = matching.assign(jnp.where(valid[None, :], traj_cost, jnp.inf), method=method)
     traj = res.cols
     # Goals matched to empty slots fall back to their cheapest valid trajectory.
-    fallback = jnp.argmin(traj_cost, axis=-1)
+    fallback = jnp.argmin(jnp.where(valid[None, :], traj_cost, jnp.inf), axis=-1)
     traj = jnp.where(valid[traj], traj, fallback)
     s = best_s[jnp.arange(k), traj]
     return states[traj, s], jnp.sum(traj_cost[jnp.arange(k), traj])

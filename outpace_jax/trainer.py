@@ -234,7 +234,9 @@ class Program:
         es = jax.vmap(env.with_goal)(es, goals)
         use_p = (state.env_steps >= cfg.explore_filter_step) & (state.cnml_epochs > 0)
         ctx_key, k_roll = jax.random.split(k_roll)
-        context = self.cnml_context(state, ctx_key)
+        # The pool's trace is shared by every exploration query of the rollout.
+        context = cnml.prepare_context(state.cnml.params, self.cnml_context(state, ctx_key),
+                                       self.cnml_config)
 
         def p_fn(q, key):
             return cnml.predict(state.cnml.params, q, context, key, self.cnml_config)
