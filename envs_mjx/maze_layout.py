@@ -156,11 +156,12 @@ class MazeLayout:
         x, y = xy[..., 0, None], xy[..., 1, None]  # [..., 1]
         cells = self.wall_cells
         walls = jnp.asarray(cells).reshape((1,) * (xy.ndim - 1) + cells.shape)  # [..., W, 4]
+        # Closed boxes: the seam between two adjacent wall cells is wall, not free space.
         inside_wall = (
-            (x > walls[..., 0] - margin)
-            & (x < walls[..., 2] + margin)
-            & (y > walls[..., 1] - margin)
-            & (y < walls[..., 3] + margin)
+            (x >= walls[..., 0] - margin)
+            & (x <= walls[..., 2] + margin)
+            & (y >= walls[..., 1] - margin)
+            & (y <= walls[..., 3] + margin)
         )
         ex0, ey0, ex1, ey1 = self.extent
         in_grid = (

@@ -295,6 +295,8 @@ class Program:
         metrics = {
             "train/curriculum_success": jnp.mean(reached.astype(jnp.float32)),
             "train/goal_to_final": jnp.mean(jnp.linalg.norm(state.goals - final, axis=-1)),
+            "train/goal_from_start": jnp.mean(jnp.linalg.norm(
+                state.goals - jnp.mean(ag0, axis=0, keepdims=True), axis=-1)),
             "train/final_dist": jnp.mean(jnp.linalg.norm(ag[:, -1] - final, axis=-1)),
             "train/nan_actions": jnp.sum(es.metrics["nan_actions"]),
         }

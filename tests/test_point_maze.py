@@ -154,6 +154,23 @@ def test_is_free_matches_spec(name, ro):
 
 
 @pytest.mark.parametrize("name", NAMES)
+def test_seams_between_wall_cells_are_walls(name, ro):
+    """The shared edge of two adjacent wall cells lies inside the wall (the grid test above
+    samples off cell boundaries, so it cannot see this)."""
+    cells = [tuple(c) for c in ro.env(name).layout.wall_cells]
+    pts = []
+    for x0, y0, x1, y1 in cells:
+        for a in cells:
+            if a == (x1, y0, x1 + (x1 - x0), y1):  # right neighbour is a wall too
+                pts.append((x1, (y0 + y1) / 2))
+            if a == (x0, y1, x1, y1 + (y1 - y0)):  # upper neighbour is a wall too
+                pts.append(((x0 + x1) / 2, y1))
+    assert pts
+    got = np.asarray(ro.env(name).is_free(jnp.asarray(pts, jnp.float32)))
+    assert not got.any(), np.asarray(pts)[got]
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_is_free_margin(name, ro):
     pts = _grid(name)
     got = np.asarray(ro.env(name).is_free(jnp.asarray(pts), margin=0.5))

@@ -116,3 +116,21 @@ def test_corrupt_checkpoint_raises(runner, tmp_path):
         checkpoint.restore(str(tmp_path), state)
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
         checkpoint.restore(str(tmp_path / "nothing"), state)
+
+
+@pytest.mark.slow
+def test_short_cpu_run_moves_curriculum_away_from_start(tmp_path):
+    """`make train`'s demo for 20k env steps: the curriculum goals leave the start region."""
+    from experiments.train import train
+    from outpace_jax.config import cpu_demo
+
+    config = dataclasses.replace(cpu_demo(TrainConfig(seed=0)), total_env_steps=20_000,
+                                 eval_every=20_000)
+    train(config, run_dir=str(tmp_path), progress=False)
+    import json
+
+    rows = [json.loads(line) for line in open(tmp_path / "metrics.jsonl")]
+    dist = [r["train/goal_from_start"] for r in rows if "train/goal_from_start" in r]
+    assert dist[0] < 1.0  # the first goals sit at the start
+    assert np.mean(dist[-3:]) > dist[0] + 3.0, dist
+    assert (tmp_path / "curriculum.png").exists() and (tmp_path / "heatmaps.png").exists()
