@@ -21,8 +21,8 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from experiments.train import Logger, config_of
 from experiments.train import Args as TrainArgs
+from experiments.train import Logger, config_of
 from outpace_jax import checkpoint
 from outpace_jax import sweep as sw
 from outpace_jax.config import TrainConfig

@@ -57,7 +57,7 @@ class Schedule:
     evaluate: bool
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def horizon(config: TrainConfig) -> int:
     return envs_mjx.make(config.env).horizon
 
