@@ -23,7 +23,6 @@ function under ``torch.func.vmap(grad(...))``, chunked.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import os
 import sys
@@ -37,6 +36,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from experiments.benchutil import write_csv  # noqa: E402
 from outpace_jax import cnml  # noqa: E402
 
 PRECISIONS = ("highest", "TF32_TF32_F32_X3", "BF16_BF16_F32_X6", "default")
@@ -308,13 +308,7 @@ def main(argv=None):
             for k in base_keys:
                 if k[1].startswith("fast"):
                     print(f"  Q={nq:>7d}  {b:10s} / {k[1]:12s} [{k[2]}] = {bt / by[k]:8.1f}x")
-    if args.csv and rows:
-        os.makedirs(os.path.dirname(os.path.abspath(args.csv)), exist_ok=True)
-        with open(args.csv, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {args.csv}")
+    write_csv(args.csv, rows)
 
 
 if __name__ == "__main__":

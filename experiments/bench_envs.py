@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import csv
-import os
 import sys
 import time
 
@@ -24,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 import envs_mjx
+from experiments.benchutil import write_csv
 
 DEFAULT_ENVS = ("PointUMaze", "PointNMaze", "PointSpiralMaze")
 
@@ -131,13 +130,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 f"{row['compile_s']:>10.2f} {row['steps_per_s']:>14,.0f}",
                 flush=True,
             )
-    if args.csv:
-        os.makedirs(os.path.dirname(args.csv) or ".", exist_ok=True)
-        with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {args.csv}")
+    write_csv(args.csv, rows)
     return rows
 
 

@@ -20,14 +20,13 @@ SAC ≥ 2,000 updates/s for 1 seed and ≥ 8× that aggregate for 16 seeds.
 from __future__ import annotations
 
 import argparse
-import csv
-import os
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
 
+from experiments.benchutil import write_csv
 from outpace_jax import potential, sac
 
 OBS, ACT, GOAL = 10, 2, 2
@@ -200,13 +199,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             u1, u16 = one[0]["updates_per_s_per_seed"], many[0]["aggregate_updates_per_s"]
             print(f"bar [{variant}]: 1 seed {u1:,.0f}/s (>= 2,000: {u1 >= 2000}); "
                   f"16 seeds aggregate {u16:,.0f}/s = {u16 / u1:.1f}x (>= 8x: {u16 >= 8 * u1})")
-    if args.csv:
-        os.makedirs(os.path.dirname(args.csv) or ".", exist_ok=True)
-        with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        print(f"wrote {args.csv}")
+    write_csv(args.csv, rows)
     return rows
 
 

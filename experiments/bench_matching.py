@@ -16,7 +16,6 @@ degenerate <= 1 ms; vmap over 32 <= 2x one problem.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
 import sys
@@ -26,6 +25,7 @@ import jax
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from experiments.benchutil import write_csv
 from outpace_jax import matching as M
 
 HUNGARIAN_MAX_WORK = 2e9  # K^2 N above which the O(K^2 N) sequential Hungarian is skipped
@@ -151,11 +151,7 @@ def main(argv=None):
               f"{str(r['K']) + 'x' + str(r['N']):>10} {r['batch']:>5} {r['time_ms']:>10.3f} "
               f"{r['gap_over_range']:>10.2e} {r['bound_over_range']:>10.2e} "
               f"{str(r['converged']):>5} {str(r['rounds']):>6}{extra}")
-    if args.csv:
-        with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+    write_csv(args.csv, rows)
     return rows
 
 
