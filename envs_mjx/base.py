@@ -233,6 +233,22 @@ def register(name: str, factory: Callable[..., GoalEnv]) -> None:
     _REGISTRY[name] = factory
 
 
+def config_factory(name: str, env_cls: type, config_cls: type) -> Callable[..., GoalEnv]:
+    """Registry factory `**overrides -> env_cls(name, config_cls(**overrides))`; unknown keys
+    raise ValueError listing the valid ones."""
+    fields = {f.name for f in dataclasses.fields(config_cls)}
+
+    def factory(**overrides: Any) -> GoalEnv:
+        unknown = sorted(set(overrides) - fields)
+        if unknown:
+            raise ValueError(
+                f"{name}: unknown config keys {unknown}; valid keys: {', '.join(sorted(fields))}"
+            )
+        return env_cls(name, config_cls(**overrides))
+
+    return factory
+
+
 def names() -> tuple[str, ...]:
     """Registered env names, sorted."""
     return tuple(sorted(_REGISTRY))

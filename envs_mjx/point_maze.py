@@ -292,19 +292,5 @@ class PointMazeEnv(base.GoalEnv):
         return jnp.where(hit & hit2, old, bounced)
 
 
-def _factory(name: str):
-    fields = {f.name for f in dataclasses.fields(PointMazeConfig)}
-
-    def make(**overrides: Any) -> PointMazeEnv:
-        unknown = sorted(set(overrides) - fields)
-        if unknown:
-            raise ValueError(
-                f"{name}: unknown config keys {unknown}; valid keys: {', '.join(sorted(fields))}"
-            )
-        return PointMazeEnv(name, PointMazeConfig(**overrides))
-
-    return make
-
-
 for _name in MAZES:
-    base.register(_name, _factory(_name))
+    base.register(_name, base.config_factory(_name, PointMazeEnv, PointMazeConfig))

@@ -459,19 +459,5 @@ class SawyerPegEnv(base.GoalEnv):
         return d, raw, ag
 
 
-def _factory(name: str):
-    fields = {f.name for f in dataclasses.fields(SawyerPegConfig)}
-
-    def make(**overrides: Any) -> SawyerPegEnv:
-        unknown = sorted(set(overrides) - fields)
-        if unknown:
-            raise ValueError(
-                f"{name}: unknown config keys {unknown}; valid keys: {', '.join(sorted(fields))}"
-            )
-        return SawyerPegEnv(name, SawyerPegConfig(**overrides))
-
-    return make
-
-
 for _name in TASKS:
-    base.register(_name, _factory(_name))
+    base.register(_name, base.config_factory(_name, SawyerPegEnv, SawyerPegConfig))

@@ -358,7 +358,7 @@ class Program:
                                     self.scale_goal(s.goal))
         return state.replace(potential=f), {f"f/{k}": jnp.mean(v) for k, v in metrics.items()}
 
-    def cnml_train(self, state: TrainState, epochs: int) -> tuple[TrainState, dict]:
+    def cnml_train(self, state: TrainState, epochs: int = 1) -> tuple[TrainState, dict]:
         def body(carry, key):
             st = carry
             k1, k2 = jax.random.split(key)
@@ -397,24 +397,31 @@ class Program:
     # ---- one iteration ----------------------------------------------------------------------
     def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
         """Alg. 1, one iteration: propose → collect → SAC → f_φ → meta-NML (and eval)."""
-        metrics = {}
-        if plan.propose:
-            state, m = self.propose(state)
-            metrics.update(m)
-        state, m = self.collect(state, plan.random_actions)
+        return _round(state, plan, self.propose, self.collect, self.sac_updates,
+                      self.potential_block, self.cnml_train, self.evaluate)
+
+
+def _round(state, plan: Schedule, propose, collect, sac_updates, potential_block, cnml_epoch,
+           evaluate) -> tuple[TrainState, dict]:
+    """The order of one iteration, shared by `Program` (pure) and `Runner` (jitted pieces)."""
+    metrics = {}
+    if plan.propose:
+        state, m = propose(state)
         metrics.update(m)
-        if plan.sac_updates:
-            state, m = self.sac_updates(state, plan.sac_updates)
-            metrics.update(m)
-        if plan.f_steps:
-            state, m = self.potential_block(state, plan.f_steps)
-            metrics.update(m)
-        if plan.cnml_epochs:
-            state, m = self.cnml_train(state, plan.cnml_epochs)
-            metrics.update(m)
-        if plan.evaluate:
-            metrics.update(self.evaluate(state))
-        return state, metrics
+    state, m = collect(state, plan.random_actions)
+    metrics.update(m)
+    if plan.sac_updates:
+        state, m = sac_updates(state, plan.sac_updates)
+        metrics.update(m)
+    if plan.f_steps:
+        state, m = potential_block(state, plan.f_steps)
+        metrics.update(m)
+    for _ in range(plan.cnml_epochs):  # one epoch per call: one compiled program for any count
+        state, m = cnml_epoch(state)
+        metrics.update(m)
+    if plan.evaluate:
+        metrics.update(evaluate(state))
+    return state, metrics
 
 
 class Runner:
@@ -441,24 +448,9 @@ class Runner:
         self.init = jax.jit(wrap(p.init))
 
     def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
-        metrics = {}
-        if plan.propose:
-            state, m = self._propose(state)
-            metrics.update(m)
-        state, m = self._collect[plan.random_actions](state)
-        metrics.update(m)
-        if plan.sac_updates:
-            state, m = self._sac(plan.sac_updates)(state)
-            metrics.update(m)
-        if plan.f_steps:
-            state, m = self._f(plan.f_steps)(state)
-            metrics.update(m)
-        for _ in range(plan.cnml_epochs):
-            state, m = self._cnml(state)
-            metrics.update(m)
-        if plan.evaluate:
-            metrics.update(self._eval(state))
-        return state, metrics
+        return _round(state, plan, self._propose, lambda s, r: self._collect[r](s),
+                      lambda s, n: self._sac(n)(s), lambda s, n: self._f(n)(s), self._cnml,
+                      self._eval)
 
     def evaluate(self, state: TrainState) -> dict:
         return self._eval(state)
