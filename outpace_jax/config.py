@@ -134,7 +134,7 @@ class TrainConfig:
     pool_trajectories: int = 100
     candidate_stride: int | None = None
     cost: Literal["outpace", "only_cnml", "only_f"] = "outpace"
-    cost_form: Literal["paper", "official"] | None = None
+    cost_form: Literal["paper", "objective", "official"] | None = None  # objective: uses c
     matcher: Literal["auction", "sinkhorn", "hungarian", "scipy"] = "auction"
     explore_every: int = 10  # post-success goal switch period
     explore_candidates: int = 10

@@ -87,16 +87,23 @@ def candidate_states(pool: TrajectoryPool, stride: int) -> jax.Array:
 
 
 def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.Array,
-               *, cost: str, form: str, f_scale: float) -> jax.Array:
+               *, cost: str, form: str, f_scale: float, c: jax.Array = 4.0) -> jax.Array:
     """Cost matrix [K, N] of candidates (p_cand [N] = p_CNML(e=1|s), v_cand [N] = temporal
     distance from the start, −f(ag_0, s)) against goals (p_goals [K] = p_CNML(e=1|g+)).
 
     paper (Eq. 11):   w = CE(p(s); y = p(g+)) − L·v(s)
+    objective (Eq. 10 per state, any guidance constant c):
+                      w = −log(η_ucert(s) + c·η_guidance(s)) − L·v(s)  (Eq. 11 assumes c = 4)
     official:         w = −log p(s) − L·f_scale·v̂(s), v̂ min-max scaled to [−1, 1]
     cost="only_cnml" drops the v term, cost="only_f" the CNML term (paper §5.2 ablations).
     """
     if cost not in ("outpace", "only_cnml", "only_f"):
         raise ValueError(f"cost {cost!r}; choose 'outpace', 'only_cnml' or 'only_f'")
+    if form == "objective":
+        weight = 0.0 * L if cost == "only_cnml" else L
+        term = jnp.zeros_like(p_cand) if cost == "only_f" else -cnml.curriculum_objective(p_cand, c)
+        return jnp.broadcast_to((term - weight * v_cand)[None, :], (p_goals.shape[0],
+                                                                    p_cand.shape[0]))
     if form == "paper":
         v, weight = v_cand, L
         y = p_goals
@@ -106,7 +113,7 @@ def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.
         weight = L * f_scale
         y = jnp.ones_like(p_goals)  # CE with target 1 is −log p(s), whatever the goal
     else:
-        raise ValueError(f"cost form {form!r}; choose 'paper' or 'official'")
+        raise ValueError(f"cost form {form!r}; choose 'paper', 'objective' or 'official'")
     if cost == "only_f":
         return jnp.broadcast_to(-weight * v[None, :], (p_goals.shape[0], v.shape[0]))
     weight = 0.0 * weight if cost == "only_cnml" else weight

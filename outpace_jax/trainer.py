@@ -214,7 +214,8 @@ class Program:
         start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
         v = -potential.value(state.potential, self.scale_goal(start), self.scale_goal(flat))
         cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
-                                     form=cfg.cost_form, f_scale=self.f_scale)
+                                     form=cfg.cost_form, f_scale=self.f_scale,
+                                     c=state.hp.guidance_c)
         goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
                                                 state.pool.valid, cfg.matcher)
         # Until a trajectory has moved there is nothing to propose: keep the old goals.

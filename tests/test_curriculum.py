@@ -62,6 +62,14 @@ def test_goal_costs_paper_formula():
     # official: −log p − L·f_scale·v̂ with v̂ = min-max to [−1, 1]; no dependence on the goal
     ref_off = -np.log(np.asarray(p)) - 1.0 * np.array([-1.0, 0.0, 1.0])
     np.testing.assert_allclose(np.asarray(off), np.broadcast_to(ref_off, (2, 3)), rtol=1e-5)
+    # Eq. 10 per state with guidance c; with c = 4 it equals −log(2p) for p ≥ 0.5 (paper A.2)
+    for c in (4.0, 1.0):
+        obj = curriculum.goal_costs(p, v, pg, jnp.float32(0.5), cost="outpace",
+                                    form="objective", f_scale=1.0, c=jnp.float32(c))
+        pp = np.asarray(p, np.float64)
+        eta = 1 - np.abs(1 - 2 * pp) + c * np.where(pp >= 0.5, pp - 0.5, 0.0)
+        ref_obj = -np.log(eta) - 0.5 * np.asarray(v)
+        np.testing.assert_allclose(np.asarray(obj), np.broadcast_to(ref_obj, (2, 3)), rtol=1e-5)
 
 
 def test_propose_goals_matches_bruteforce():
