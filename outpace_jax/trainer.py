@@ -307,8 +307,11 @@ class Program:
     def _rewards(self, state: TrainState, s: replay.Sample) -> jax.Array:
         if self.config.reward == "sparse":
             return s.success.astype(jnp.float32) - 1.0
-        return potential.reward(state.potential, self.scale_goal(s.next_ag),
-                                self.scale_goal(s.goal))
+        r = potential.reward(state.potential, self.scale_goal(s.next_ag),
+                             self.scale_goal(s.goal))
+        if self.config.reward_form == "paper" and self.config.reward_max is not None:
+            r = jnp.minimum(r, self.config.reward_max)
+        return r
 
     def sac_updates(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
         """n SAC updates (rounded up to the actor/target period), each on a fresh mixed
