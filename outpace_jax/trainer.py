@@ -131,7 +131,6 @@ class Program:
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
             second_order=config.cnml_second_order, n_outer=config.cnml_outer_points)
         self.candidate_stride = config.candidate_stride
-        self.f_scale = self.c.max_dis * (1.0 - 0.99)
 
     # ---- scaling ----------------------------------------------------------------------------
     def scale_obs(self, obs: jax.Array) -> jax.Array:
@@ -203,7 +202,7 @@ class Program:
     # ---- curriculum (Alg. 1 line 3) -----------------------------------------------------------
     def propose(self, state: TrainState) -> tuple[TrainState, dict]:
         cfg = self.config
-        rng, k1, k2, k3 = jax.random.split(state.rng, 4)
+        rng, k1, k2 = jax.random.split(state.rng, 3)
         states = curriculum.candidate_states(state.pool, self.candidate_stride)  # [P, S, G]
         P, S, G = states.shape
         flat = states.reshape(P * S, G)
@@ -214,13 +213,13 @@ class Program:
         start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
         v = -potential.value(state.potential, self.scale_goal(start), self.scale_goal(flat))
         cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
-                                     form=cfg.cost_form, f_scale=self.f_scale,
+                                     form=cfg.cost_form,
+                                     f_scale=self.c.max_dis * (1.0 - state.hp.gamma),
                                      c=state.hp.guidance_c)
         goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
                                                 state.pool.valid, cfg.matcher)
         # Until a trajectory has moved there is nothing to propose: keep the old goals.
         goals = jnp.where(jnp.any(state.pool.valid), goals, state.goals)
-        del k3
         return state.replace(goals=goals, rng=rng), {"curriculum/cost": total}
 
     # ---- rollouts (Alg. 1 lines 4–14) ---------------------------------------------------------
