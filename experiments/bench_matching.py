@@ -132,26 +132,31 @@ def main(argv=None):
     devices = [jax.devices()[0]]
     if args.cpu_too and devices[0].platform != "cpu":
         devices.append(jax.devices("cpu")[0])
-    rows: list[dict] = []
-    for dev in devices:
-        bench(dev, sizes, methods, args.vmap, args.repeats, rows, json.loads(args.opts))
-    singles = {(r["device"], r["K"], r["N"]): r["time_ms"] for r in rows
-               if r["method"] == "auction" and r["family"] == "uniform"}
     hdr = (f"{'device':<18} {'method':<13} {'family':<10} {'KxN':>10} {'batch':>5} "
            f"{'time_ms':>10} {'gap/range':>10} {'bound/rng':>10} {'conv':>5} {'rounds':>6}")
     print(hdr)
     print("-" * len(hdr))
-    for r in rows:
-        extra = ""
-        if r["method"] == "auction-vmap":
-            one = singles.get((r["device"], r["K"], r["N"]))
-            if one:
-                extra = f"  ({r['time_ms'] / one:.2f}x one problem)"
-        print(f"{r['device'][:18]:<18} {r['method']:<13} {r['family']:<10} "
-              f"{str(r['K']) + 'x' + str(r['N']):>10} {r['batch']:>5} {r['time_ms']:>10.3f} "
-              f"{r['gap_over_range']:>10.2e} {r['bound_over_range']:>10.2e} "
-              f"{str(r['converged']):>5} {str(r['rounds']):>6}{extra}")
-    write_csv(args.csv, rows)
+    rows: list[dict] = []
+    # Rows are printed (and the CSV rewritten) after every size, so a run cut off by a time
+    # limit still reports what it measured.
+    for dev in devices:
+        for size in sizes:
+            first = len(rows)
+            bench(dev, [size], methods, args.vmap, args.repeats, rows, json.loads(args.opts))
+            singles = {(r["device"], r["K"], r["N"]): r["time_ms"] for r in rows
+                       if r["method"] == "auction" and r["family"] == "uniform"}
+            for r in rows[first:]:
+                extra = ""
+                if r["method"] == "auction-vmap":
+                    one = singles.get((r["device"], r["K"], r["N"]))
+                    if one:
+                        extra = f"  ({r['time_ms'] / one:.2f}x one problem)"
+                print(f"{r['device'][:18]:<18} {r['method']:<13} {r['family']:<10} "
+                      f"{str(r['K']) + 'x' + str(r['N']):>10} {r['batch']:>5} "
+                      f"{r['time_ms']:>10.3f} {r['gap_over_range']:>10.2e} "
+                      f"{r['bound_over_range']:>10.2e} {str(r['converged']):>5} "
+                      f"{str(r['rounds']):>6}{extra}", flush=True)
+            write_csv(args.csv, rows)
     return rows
 
 
