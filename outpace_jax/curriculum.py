@@ -130,14 +130,12 @@ def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: 
     the valid ones (a trajectory may then serve twice).
     """
     k = cost.shape[0]
-    best_s = jnp.argmin(cost, axis=-1)  # [K, P]
-    traj_cost = jnp.min(cost, axis=-1)  # [K, P]
-    # +inf marks a forbidden pair for the matchers (a finite sentinel would set their scale).
-    res = matching.assign(jnp.where(valid[None, :], traj_cost, jnp.inf), method=method)
-    traj = res.cols
+    # Empty slots get +inf: forbidden for the matchers (a finite sentinel would set their scale).
+    traj_cost, best_s = matching.trajectory_costs(
+        cost, jnp.broadcast_to(valid[:, None], cost.shape[1:]))  # [K, P] each
+    traj = matching.assign(traj_cost, method=method).cols
     # Goals matched to empty slots fall back to their cheapest valid trajectory.
-    fallback = jnp.argmin(jnp.where(valid[None, :], traj_cost, jnp.inf), axis=-1)
-    traj = jnp.where(valid[traj], traj, fallback)
+    traj = jnp.where(valid[traj], traj, jnp.argmin(traj_cost, axis=-1))
     s = best_s[jnp.arange(k), traj]
     return states[traj, s], jnp.sum(traj_cost[jnp.arange(k), traj])
 

@@ -219,7 +219,9 @@ class Program:
         goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
                                                 state.pool.valid, cfg.matcher)
         # Until a trajectory has moved there is nothing to propose: keep the old goals.
-        goals = jnp.where(jnp.any(state.pool.valid), goals, state.goals)
+        any_valid = jnp.any(state.pool.valid)
+        goals = jnp.where(any_valid, goals, state.goals)
+        total = jnp.where(any_valid, total, 0.0)  # all-+inf costs otherwise
         return state.replace(goals=goals, rng=rng), {"curriculum/cost": total}
 
     # ---- rollouts (Alg. 1 lines 4–14) ---------------------------------------------------------
