@@ -35,8 +35,7 @@ class Args(TrainArgs):
 
     seeds: int = 4
     grid: tuple[str, ...] = ()
-    out: str | None = None  # sweep directory (resume: pass the same --out and --resume-sweep)
-    resume_sweep: bool = False
+    out: str | None = None  # sweep directory (continue one with --resume DIR)
 
 
 def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
@@ -157,7 +156,8 @@ def aggregate(out: str, rows: list[dict]) -> None:
 def main() -> None:
     args = tyro.cli(Args)
     base = config_of(args)
-    out = args.out or os.path.join("runs", f"sweep-{base.env}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out = args.resume or args.out or os.path.join(
+        "runs", f"sweep-{base.env}-{time.strftime('%Y%m%d-%H%M%S')}")
     programs, settings = sw.split_grid(sw.parse_grid(list(args.grid)))
     if len(programs) > 1:
         print(f"{len(programs)} structural settings ({', '.join(map(str, programs))}): they "
@@ -168,7 +168,8 @@ def main() -> None:
         sub = out if len(programs) == 1 else os.path.join(out, f"program{i}")
         print(f"program {i}: {overrides or 'base config'} × {len(settings)} settings × "
               f"{args.seeds} seeds on {jax.device_count()} device(s) → {sub}")
-        prog_rows = run_program(config, settings, args.seeds, sub, resume=args.resume_sweep)
+        prog_rows = run_program(config, settings, args.seeds, sub,
+                                resume=args.resume is not None)
         for r in prog_rows:
             r["setting"] = "-".join(filter(None, [
                 "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))
