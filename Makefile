@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(BIN)/python -m experiments.bench_matching
 	$(BIN)/python -m experiments.bench_cnml
 	$(BIN)/python -m experiments.bench_learners
+	$(BIN)/python -m experiments.bench_trainer
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -278,7 +278,8 @@ def main(argv=None):
     if not args.no_train:
         data = cnml.MetaNMLData(jnp.asarray(cx[:half]), jnp.asarray(cx[half:]))
         n_tasks = 2 * n_points
-        for prec in ("highest", "TF32_TF32_F32_X3", "default"):
+        # The trainer's precision (default) first: a time-limited run still reports it.
+        for prec in ("default", "TF32_TF32_F32_X3", "highest"):
             if prec not in precisions:
                 continue
             for so in (True, False):

@@ -1,0 +1,130 @@
+"""Where a training round's time goes: each jitted piece of `Runner`, for 1 and for S seeds.
+
+    python -m experiments.bench_trainer                        # PointUMaze, full sizes, seeds 1,16
+    python -m experiments.bench_trainer --quick                # CPU smoke run (tiny sizes)
+    python -m experiments.bench_trainer --env PointNMaze --seeds 1,4,16 --utd 0.5
+
+For each seed count S the script builds the trainer's `Runner` (vmapped over S members when
+S > 1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
+piece of a round — propose, collect (E·T env steps), `sac_updates(n)` with n = utd·E·T, one
+f_φ block, one meta-NML epoch, evaluation — as the best of `--repeats` calls after a warm-up
+call (compile time reported separately). The last columns project a whole run from the
+reference schedule: per round 1 proposal, 1 collect, n SAC updates, E·T/f_every f_φ blocks,
+E·T/cnml_every meta-NML epochs, E·T/eval_every evaluations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+import jax
+import numpy as np
+
+from experiments.benchutil import write_csv
+from outpace_jax.config import TrainConfig, cpu_demo, resolve
+from outpace_jax.trainer import Program, Runner
+
+
+def _timed(fn, state, repeats):
+    """(state, compile+first call s, best call s). fn donates its state argument."""
+    t0 = time.perf_counter()
+    state, out = fn(state)
+    jax.block_until_ready((state, out))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, out = fn(state)
+        jax.block_until_ready((state, out))
+        best = min(best, time.perf_counter() - t0)
+    return state, first, best
+
+
+def bench(config: TrainConfig, seeds: int, repeats: int) -> list[dict]:
+    program = Program(config)
+    cfg = program.config
+    runner = Runner(program, batched=seeds > 1)
+    hp = program.default_hparams()
+    if seeds > 1:
+        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), seeds)
+        hp = jax.tree.map(lambda x: np.broadcast_to(x, (seeds,)), hp)
+    else:
+        keys = jax.random.PRNGKey(cfg.seed)
+    state = runner.init(keys, hp)
+    per_round = cfg.num_envs * program.T
+    n_sac = int(round(cfg.utd * per_round))
+    for _ in range(2):
+        state, _ = runner._collect[True](state)
+    state, _ = runner._cnml(state)
+    pieces = {
+        "propose": (runner._propose, 1.0),
+        "collect": (runner._collect[False], 1.0),
+        f"sac x{n_sac}": (runner._sac(n_sac), 1.0 if n_sac else 0.0),
+        f"f_phi x{cfg.f_steps}": (runner._f(cfg.f_steps), per_round / cfg.f_every),
+        "cnml epoch": (runner._cnml, per_round / cfg.cnml_every),
+        "evaluate": (lambda s: (s, runner._eval(s)), per_round / cfg.eval_every),
+    }
+    rows = []
+    for name, (fn, per) in pieces.items():
+        if per == 0.0:
+            continue
+        print(f"  {name} ...", flush=True)  # a time-limited run shows where it stopped
+        state, first, best = _timed(fn, state, repeats)
+        rows.append({"piece": name, "seeds": seeds, "first_s": first, "call_ms": best * 1e3,
+                     "per_round": per, "round_ms": best * 1e3 * per})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--env", default="PointUMaze")
+    p.add_argument("--preset", default="paper", choices=("paper", "official"))
+    p.add_argument("--seeds", default="1,16", help="comma-separated member counts")
+    p.add_argument("--utd", type=float, default=1.0, help="SAC updates per env step")
+    p.add_argument("--steps", type=int, default=500_000, help="env steps of the projected run")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--csv", default="build/bench_trainer.csv")
+    p.add_argument("--quick", action="store_true", help="cpu_demo sizes, 2 members at most")
+    args = p.parse_args(argv)
+    try:
+        seed_list = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--seeds {args.seeds!r} must be comma-separated integers")
+    if not seed_list or min(seed_list) < 1 or args.repeats < 1:
+        p.error("seeds and repeats must be >= 1")
+    config = TrainConfig(env=args.env, preset=args.preset, utd=args.utd)
+    if args.quick:
+        config = dataclasses.replace(cpu_demo(config), num_envs=4, num_goals=4,
+                                     pool_trajectories=8, buffer_capacity=20_000,
+                                     post_capacity=5_000)
+        seed_list = [min(s, 2) for s in seed_list]
+    config = resolve(config)
+    print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
+    dev = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
+    head = (f"{'piece':<12} {'seeds':>5} {'first_s':>8} {'call_ms':>10} {'per_round':>9} "
+            f"{'round_ms':>10}")
+    rows = []
+    per_round = config.num_envs * Program(config).T
+    for s in seed_list:
+        print(head)
+        print("-" * len(head))
+        got = bench(config, s, args.repeats)
+        for r in got:
+            print(f"{r['piece']:<12} {r['seeds']:>5} {r['first_s']:>8.2f} {r['call_ms']:>10.2f} "
+                  f"{r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)
+        round_s = sum(r["round_ms"] for r in got) / 1e3
+        compile_s = sum(r["first_s"] for r in got)
+        run_s = round_s * args.steps / per_round
+        print(f"seeds={s}: {round_s * 1e3:.1f} ms per round of {per_round} env steps → "
+              f"{args.steps:,} env steps in {run_s:.0f} s (+ ≈{compile_s:.0f} s compile); "
+              f"{s * per_round / round_s:,.0f} member env steps/s\n", flush=True)
+        rows += [{**r, "device": dev, "env": config.env, "utd": config.utd} for r in got]
+    write_csv(args.csv, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
