@@ -2,6 +2,12 @@
 
 Every layer is orthogonally initialised with gain 1 and zero bias, as in the reference
 implementation (its `weight_init` on every `nn.Linear`).
+
+The orthogonal matrices come from Gram–Schmidt in plain jnp (`orthogonal`), not from LAPACK's QR
+(flax's `initializers.orthogonal`): jaxlib 0.10.2's CPU LAPACK kernels split a batched QR over
+XLA's intra-op thread pool and block their pool thread until the pieces finish, so a few such
+QRs at once (the twin critics, the f_φ ensemble, or init vmapped over sweep members) deadlock a
+2-core CPU at 0% CPU with no error.
 """
 
 from __future__ import annotations
@@ -9,9 +15,10 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 
-__all__ = ["MLP", "ACTIVATIONS", "get_activation"]
+__all__ = ["MLP", "ACTIVATIONS", "get_activation", "orthogonal"]
 
 ACTIVATIONS: dict[str, Callable[[jnp.ndarray], jnp.ndarray]] = {
     "relu": nn.relu,
@@ -31,6 +38,34 @@ def get_activation(name: str | Callable) -> Callable[[jnp.ndarray], jnp.ndarray]
     return ACTIVATIONS[name]
 
 
+def orthogonal(gain: float = 1.0) -> Callable:
+    """Initializer with flax's `initializers.orthogonal` contract for 2-D kernels [in, out]:
+    gain · Q, where Q has orthonormal columns (in ≥ out) or rows (in < out) and is the Q of the
+    QR factorisation with positive diagonal of a standard normal matrix — the same Q that flax
+    computes with LAPACK, here by Gram–Schmidt with one re-orthogonalisation pass (CGS2, accurate
+    to float32 rounding), so it needs no LAPACK call (see the module docstring)."""
+
+    def init(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> jax.Array:
+        if len(shape) != 2:
+            raise ValueError(f"orthogonal init expects a 2-D kernel shape, got {tuple(shape)}")
+        n_in, n_out = shape
+        tall = (max(n_in, n_out), min(n_in, n_out))
+        a = jax.random.normal(key, tall, jnp.float32)
+
+        def column(q, j_col):
+            j, v = j_col
+            for _ in range(2):  # the second pass restores orthogonality lost to rounding
+                v = v - q @ (q.T @ v)
+            return q.at[:, j].set(v / jnp.linalg.norm(v)), None
+
+        q, _ = jax.lax.scan(column, jnp.zeros(tall, jnp.float32),
+                            (jnp.arange(tall[1]), a.T))
+        q = q if n_in >= n_out else q.T
+        return (gain * q).astype(dtype)
+
+    return init
+
+
 class MLP(nn.Module):
     """x: [..., D] -> [..., out]; `len(hidden)` hidden layers with `activation` between them.
 
@@ -48,7 +83,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
         act = get_activation(self.activation)
-        init = nn.initializers.orthogonal(self.gain)
+        init = orthogonal(self.gain)
         for i, width in enumerate(self.hidden):
             x = nn.Dense(width, kernel_init=init, bias_init=nn.initializers.zeros,
                          name=f"Dense_{i}")(x)

@@ -225,3 +225,20 @@ def test_sac_solves_point_reaching():
     assert np.all(np.isfinite(np.asarray(losses)))
     assert float(before) < 0.5, float(before)
     assert float(after) > 0.9, (float(before), float(after))
+
+
+def test_orthogonal_init_matches_lapack_qr():
+    """networks.orthogonal (Gram–Schmidt, no LAPACK) gives flax's QR-based orthogonal matrix
+    for the same key, for tall, wide and square kernels."""
+    import flax.linen as nn
+
+    from outpace_jax.networks import orthogonal
+
+    for shape in [(10, 64), (64, 64), (64, 3)]:
+        key = jax.random.PRNGKey(shape[0] + shape[1])
+        ours = np.asarray(orthogonal(1.5)(key, shape))
+        ref = np.asarray(nn.initializers.orthogonal(1.5)(key, shape))
+        np.testing.assert_allclose(ours, ref, atol=2e-6)
+        small = min(shape)
+        gram = ours.T @ ours if shape[0] >= shape[1] else ours @ ours.T
+        np.testing.assert_allclose(gram, 2.25 * np.eye(small), atol=1e-5)

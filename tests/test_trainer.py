@@ -134,3 +134,39 @@ def test_short_cpu_run_moves_curriculum_away_from_start(tmp_path):
     assert dist[0] < 1.0  # the first goals sit at the start
     assert np.mean(dist[-3:]) > dist[0] + 3.0, dist
     assert (tmp_path / "curriculum.png").exists() and (tmp_path / "heatmaps.png").exists()
+
+
+def test_batched_init_on_one_cpu_device_does_not_hang():
+    """Vmapping init over members once hung a one-device CPU process forever (jaxlib's batched
+    LAPACK QRs deadlock its thread pool: see `networks`). Conftest forces 4 host devices, which
+    hides it, so this runs in a child with XLA's defaults, pinned to two cores, on the sizes
+    that hung: two members of the `cpu_demo` nets (the tests' TINY nets did not hang)."""
+    import os
+    import subprocess
+    import sys
+
+    child = """if True:
+        import dataclasses, os
+        os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:2])
+        import jax
+        import numpy as np
+        from outpace_jax.config import TrainConfig, cpu_demo
+        from outpace_jax.trainer import Program, Runner
+        config = dataclasses.replace(cpu_demo(TrainConfig()), num_envs=4, num_goals=4,
+                                     pool_trajectories=8, buffer_capacity=20_000,
+                                     post_capacity=5_000)
+        program = Program(config)
+        hp = jax.tree.map(lambda x: np.stack([x, x]), program.default_hparams())
+        state = Runner(program, batched=True).init(jax.random.split(jax.random.PRNGKey(0), 2), hp)
+        print(jax.device_count(), int(state.env_steps.sum()), state.main.obs.shape[0])
+    """
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        out = subprocess.run([sys.executable, "-c", child], cwd=root, env=env, timeout=240,
+                             capture_output=True, text=True)
+    except subprocess.TimeoutExpired as e:
+        pytest.fail(f"batched init hung on one CPU device (killed after {e.timeout} s)")
+    assert out.returncode == 0, out.stderr[-3000:]
+    # the last line: importing mujoco.mjx prints warp notices first
+    assert out.stdout.strip().splitlines()[-1].split() == ["1", "0", "2"], out.stdout
