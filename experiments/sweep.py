@@ -42,13 +42,13 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                 resume: bool = False, progress: bool = True) -> list[dict]:
     """One program: all members of `settings × seeds`; returns one summary row per member."""
     program = Program(config)
-    runner = Runner(program, batched=True)
     mems = sw.members(seeds, settings, jax.device_count(), first_seed=config.seed)
+    sharding = sw.member_sharding(len(mems))
+    runner = Runner(program, batched=True, sharding=sharding)
     hp = sw.stack_hparams(program.default_hparams(), mems)
     keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
     one_hp = jax.tree.map(lambda x: x[0], hp)
     sw.check_memory(sw.state_bytes(program.init, keys[0], one_hp), len(mems))
-    sharding = sw.member_sharding(len(mems))
     keys, hp = jax.device_put((keys, hp), sharding)
     t0 = time.time()
     state = runner.init(keys, hp)

@@ -434,7 +434,10 @@ class Runner:
     axis when `batched`), called in `train_round` order. Counts in a `Schedule` are static, so
     a run compiles one program per piece, whatever the schedule."""
 
-    def __init__(self, program: Program, batched: bool = False):
+    def __init__(self, program: Program, batched: bool = False, sharding=None):
+        """sharding: where `init` puts every leaf of a batched state (e.g. the member axis
+        split over devices). Without it XLA replicates the leaves that do not depend on the
+        inputs — the replay buffers, most parameters — on every device."""
         self.program = program
         wrap = jax.vmap if batched else (lambda f: f)
         p = program
@@ -450,7 +453,7 @@ class Runner:
             lambda n: jax.jit(wrap(functools.partial(p.potential_block, n=n)), donate_argnums=0))
         self._cnml = jax.jit(wrap(functools.partial(p.cnml_train, epochs=1)), donate_argnums=0)
         self._eval = jax.jit(wrap(p.evaluate))
-        self.init = jax.jit(wrap(p.init))
+        self.init = jax.jit(wrap(p.init), out_shardings=sharding)
 
     def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
         return _round(state, plan, self._propose, lambda s, r: self._collect[r](s),

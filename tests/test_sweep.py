@@ -1,5 +1,5 @@
 """Sweeps: grid parsing, member padding, memory guard, and the sharded program equal to the
-unsharded one and to every member run alone (bit for bit on CPU)."""
+unsharded one to float32 rounding (not bit for bit: see the sharded test)."""
 
 
 import jax
@@ -37,22 +37,25 @@ def test_memory_guard_message():
 
 @pytest.mark.skipif(jax.device_count() < 4, reason="needs 4 (host) devices")
 def test_sharded_sweep_matches_unsharded():
-    """The member axis really is split over 4 devices, init is bit-identical, and sharding
+    """The member axis really is split over 4 devices (every leaf of the state), and sharding
     changes no number beyond float32 rounding. It is not bit for bit: XLA fuses reductions
-    differently per shard (measured: last-bit differences in SAC's Q mean, meta-NML's loss and
-    the MJX step), and a 100-step rollout's wall contacts amplify such a bit into a different
-    episode, so the learners are compared on one shared state and the physics per step."""
+    differently per shard (measured: last-bit differences in the Gram–Schmidt orthogonal init,
+    SAC's Q mean, meta-NML's loss and the MJX step), and a 100-step rollout's wall contacts
+    amplify such a bit into a different episode, so the learners are compared on one shared
+    state and the physics per step."""
     program = Program(TINY)
-    runner = Runner(program, batched=True)
     mems = sw.members(2, [{"sac_lr": 1e-4}, {"sac_lr": 3e-4}], n_devices=4)
     hp = sw.stack_hparams(program.default_hparams(), mems)
     keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
     sharding = sw.member_sharding(len(mems))
+    runner = Runner(program, batched=True, sharding=sharding)
     state = runner.init(*jax.device_put((keys, hp), sharding))
-    assert len(state.env_steps.sharding.device_set) == 4
-    plain = runner.init(keys, hp)
+    # every leaf split over the members, buffers included (not replicated on each device)
+    for leaf in jax.tree.leaves(state):
+        assert leaf.sharding.is_equivalent_to(sharding, leaf.ndim), leaf.sharding
+    plain = Runner(program, batched=True).init(keys, hp)
     for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(plain), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-6)
     state, m = runner.train_round(state, schedule(TINY, 0))  # collect + f_φ + eval, sharded
     assert all(np.all(np.isfinite(np.asarray(v))) for v in m.values())
     host = jax.device_get(state)
