@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 import envs_mjx
-from experiments.benchutil import write_csv
+from experiments.benchutil import int_list, write_csv
 
 DEFAULT_ENVS = ("PointUMaze", "PointNMaze", "PointSpiralMaze")
 
@@ -106,10 +106,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     unknown = [n for n in names if n not in envs_mjx.names()]
     if unknown:
         p.error(f"unknown envs {unknown}; known: {', '.join(envs_mjx.names())}")
-    try:
-        batches = [int(b) for b in args.batch.split(",") if b.strip()]
-    except ValueError:
-        p.error(f"--batch {args.batch!r} must be comma-separated integers")
+    batches = int_list(p, "--batch", args.batch)
     if not batches or min(batches) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("batch sizes, --steps and --repeats must be ≥ 1")
     steps, repeats = args.steps, args.repeats

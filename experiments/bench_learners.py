@@ -26,7 +26,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from experiments.benchutil import write_csv
+from experiments.benchutil import int_list, write_csv
 from outpace_jax import potential, sac
 
 OBS, ACT, GOAL = 10, 2, 2
@@ -142,10 +142,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--csv", default="build/bench_learners.csv", help="CSV output path")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
     args = p.parse_args(argv)
-    try:
-        seed_list = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        p.error(f"--seeds {args.seeds!r} must be comma-separated integers")
+    seed_list = int_list(p, "--seeds", args.seeds)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     if any(v not in ("block", "cond") for v in variants):
         p.error(f"--variants {args.variants!r}: expected a subset of block,cond")

@@ -23,9 +23,9 @@ import time
 import jax
 import numpy as np
 
-from experiments.benchutil import write_csv
+from experiments.benchutil import int_list, write_csv
 from outpace_jax.config import TrainConfig, cpu_demo, resolve
-from outpace_jax.trainer import Program, Runner
+from outpace_jax.trainer import Program, Runner, horizon
 
 
 def _timed(fn, state, repeats):
@@ -89,10 +89,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--csv", default="build/bench_trainer.csv")
     p.add_argument("--quick", action="store_true", help="cpu_demo sizes, 2 members at most")
     args = p.parse_args(argv)
-    try:
-        seed_list = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        p.error(f"--seeds {args.seeds!r} must be comma-separated integers")
+    seed_list = int_list(p, "--seeds", args.seeds)
     if not seed_list or min(seed_list) < 1 or args.repeats < 1:
         p.error("seeds and repeats must be >= 1")
     config = TrainConfig(env=args.env, preset=args.preset, utd=args.utd)
@@ -107,7 +104,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     head = (f"{'piece':<12} {'seeds':>5} {'first_s':>8} {'call_ms':>10} {'per_round':>9} "
             f"{'round_ms':>10}")
     rows = []
-    per_round = config.num_envs * Program(config).T
+    per_round = config.num_envs * horizon(config)
     for s in seed_list:
         print(head)
         print("-" * len(head))

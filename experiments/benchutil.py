@@ -2,8 +2,17 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import os
+
+
+def int_list(parser: argparse.ArgumentParser, flag: str, text: str) -> list[int]:
+    """'1,4,16' → [1, 4, 16]; anything else is a parser error naming the flag and the value."""
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        parser.error(f"{flag} {text!r} must be comma-separated integers")
 
 
 def write_csv(path: str | None, rows: list[dict]) -> None:

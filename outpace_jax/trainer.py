@@ -434,7 +434,8 @@ class Runner:
     axis when `batched`), called in `train_round` order. Counts in a `Schedule` are static, so
     a run compiles one program per piece, whatever the schedule."""
 
-    def __init__(self, program: Program, batched: bool = False, sharding=None):
+    def __init__(self, program: Program, batched: bool = False,
+                 sharding: jax.sharding.Sharding | None = None):
         """sharding: where `init` puts every leaf of a batched state (e.g. the member axis
         split over devices). Without it XLA replicates the leaves that do not depend on the
         inputs — the replay buffers, most parameters — on every device."""
