@@ -13,7 +13,8 @@ init keys and batches). Variants:
   actor branch on every call, so expect it slower for S > 1).
 f_φ: `potential.train_step` (5 × 64-64 ensemble, batch `--f-batch`).
 Reported: compile time (lower + compile) and the best of `--repeats` timed executions;
-updates/s per seed = steps / seconds, aggregate = S · steps / seconds. Bar on one H100:
+updates/s per seed = steps / seconds, aggregate = S · steps / seconds. `--profile DIR` traces
+one more run of each program and prints where the device time goes. Bar on one H100:
 SAC ≥ 2,000 updates/s for 1 seed and ≥ 8× that aggregate for 16 seeds.
 """
 
@@ -26,6 +27,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from experiments import profile_trace
 from experiments.benchutil import int_list, write_csv
 from outpace_jax import potential, sac
 
@@ -109,7 +111,7 @@ def f_program(seeds: int, batch: int, steps: int, unroll: int):
     return run, states, batches, steps
 
 
-def time_program(run, states, batches, steps, repeats):
+def time_program(run, states, batches, steps, repeats, profile_dir=None):
     t0 = time.perf_counter()
     compiled = run.lower(states, batches, jax.random.key(0)).compile()
     compile_s = time.perf_counter() - t0
@@ -123,6 +125,14 @@ def time_program(run, states, batches, steps, repeats):
         best = min(best, time.perf_counter() - t0)
     if not bool(jnp.all(jnp.isfinite(out))):
         raise RuntimeError("non-finite losses in the benchmark run")
+    if profile_dir:
+        box = [states]
+
+        def once():  # the state argument is donated: thread it through
+            box[0], o = compiled(box[0], batches, jax.random.key(repeats + 1))
+            return o
+
+        profile_trace.profile(once, profile_dir)
     return compile_s, best
 
 
@@ -141,6 +151,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--repeats", type=int, default=3, help="timed runs; the best counts")
     p.add_argument("--csv", default="build/bench_learners.csv", help="CSV output path")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU smoke run")
+    p.add_argument("--dtype", default="float32", help="SAC compute dtypes, e.g. float32,bfloat16")
+    p.add_argument("--profile", default=None, metavar="DIR", help="trace each program into DIR")
     args = p.parse_args(argv)
     seed_list = int_list(p, "--seeds", args.seeds)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
@@ -155,10 +167,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
         seed_list = [min(s, 2) for s in seed_list]
         batch, hidden, steps, repeats, f_batch = min(batch, 64), min(hidden, 64), \
             min(steps, 20), 1, min(f_batch, 64)
-    cfg = sac.SACConfig(hidden=(hidden,) * args.depth)
+    dtypes = [d.strip() for d in args.dtype.split(",") if d.strip()]
+    cfgs = [sac.SACConfig(hidden=(hidden,) * args.depth, compute_dtype=d) for d in dtypes]
+    cfg = cfgs[0]
     device = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
-    header = (f"{'learner':<8} {'variant':<6} {'seeds':>5} {'batch':>6} {'hidden':>10} "
+    header = (f"{'learner':<8} {'variant':<10} {'seeds':>5} {'batch':>6} {'hidden':>10} "
               f"{'steps':>6} {'compile_s':>9} {'run_s':>8} {'upd/s/seed':>11} {'aggregate':>11}")
     print(header)
     print("-" * len(header))
@@ -172,24 +186,29 @@ def main(argv: list[str] | None = None) -> list[dict]:
             "device": device,
         }
         rows.append(row)
-        print(f"{learner:<8} {variant:<6} {s:>5} {b:>6} {hid:>10} {n:>6} {compile_s:>9.2f} "
+        print(f"{learner:<8} {variant:<10} {s:>5} {b:>6} {hid:>10} {n:>6} {compile_s:>9.2f} "
               f"{run_s:>8.3f} {row['updates_per_s_per_seed']:>11,.1f} "
               f"{row['aggregate_updates_per_s']:>11,.1f}", flush=True)
 
     hid_s = "x".join(str(h) for h in cfg.hidden)
-    for variant in [] if args.no_sac else variants:
+    for variant, c_sac in [] if args.no_sac else [(v, c) for c in cfgs for v in variants]:
+        if c_sac.compute_dtype != "float32":
+            variant = f"{variant}-bf16"
         for s in seed_list:
-            run, st, bt, n = sac_program(cfg, s, batch, steps, variant, args.unroll)
-            c, t = time_program(run, st, bt, n, repeats)
+            run, st, bt, n = sac_program(c_sac, s, batch, steps, variant.split("-")[0],
+                                         args.unroll)
+            prof = args.profile and f"{args.profile}/sac_{variant}_{s}"
+            c, t = time_program(run, st, bt, n, repeats, prof)
             record("sac", variant, s, batch, hid_s, n, c, t)
     if not args.no_f:
         for s in seed_list:
             run, st, bt, n = f_program(s, f_batch, steps, args.unroll)
-            c, t = time_program(run, st, bt, n, repeats)
+            prof = args.profile and f"{args.profile}/f_phi_{s}"
+            c, t = time_program(run, st, bt, n, repeats, prof)
             record("f_phi", "step", s, f_batch, "5x(64x64)", n, c, t)
 
     sac_rows = [r for r in rows if r["learner"] == "sac"]
-    for variant in variants:
+    for variant in sorted({r["variant"] for r in sac_rows}):
         one = [r for r in sac_rows if r["variant"] == variant and r["seeds"] == 1]
         many = [r for r in sac_rows if r["variant"] == variant and r["seeds"] == 16]
         if one and many and not args.quick:

@@ -2,13 +2,15 @@
 
     python -m experiments.bench_matching [--sizes 20x100,200x2000,1024x8192] [--vmap 32]
         [--csv PATH] [--quick] [--repeats 20] [--methods auction,sinkhorn,hungarian,scipy]
-        [--cpu-too] [--opts '{"auction": {"sparse": 0}}']
+        [--cpu-too] [--opts '{"auction": {"sparse": 0, "unroll": 4}}'] [--profile DIR]
 
 Every jitted call is warmed up first (compile excluded) and timed with block_until_ready;
 the median of --repeats runs is reported. gap/range = (cost - scipy optimum) / cost range,
 both in float64 on the host. scipy is timed on the host (float64 linear_sum_assignment,
 outside JAX). Rows: each method on uniform costs; the auction on the degenerate family
 (goal-independent rows, the reference OUTPACE cost) and vmapped over --vmap problems.
+--profile DIR traces one more call of each jitted method on uniform costs and prints where the
+device time goes (`experiments/profile_trace.py`).
 Bars (one H100): auction exact within 1e-4 of range at 200x2000 <= 3 ms, 1024x8192 <= 30 ms;
 degenerate <= 1 ms; vmap over 32 <= 2x one problem.
 """
@@ -25,6 +27,7 @@ import jax
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from experiments import profile_trace
 from experiments.benchutil import write_csv
 from outpace_jax import matching as M
 
@@ -64,7 +67,7 @@ def gap_of(c: np.ndarray, cols, opt: float) -> float:
     return (val - opt) / max(float(np.ptp(c)), 1e-30)
 
 
-def bench(device, sizes, methods, vmap_n, repeats, rows, opts):
+def bench(device, sizes, methods, vmap_n, repeats, rows, opts, profile_dir=None):
     dname = f"{device.platform}:{device.device_kind}"
     for k, n in sizes:
         for family in ("uniform", "degenerate"):
@@ -85,6 +88,8 @@ def bench(device, sizes, methods, vmap_n, repeats, rows, opts):
                     continue
                 fn = jax.jit(lambda x, m=method: M.assign(x, m, **opts.get(m, {})))
                 t_ms, out = timed(fn, cd, repeats=repeats)
+                if profile_dir and family == "uniform":
+                    profile_trace.profile(lambda f=fn: f(cd), f"{profile_dir}/{method}_{k}x{n}")
                 rng_c = max(float(np.ptp(c)), 1e-30)
                 rounds = out.info.get("rounds", out.info.get("auction_rounds", ""))
                 rows.append(dict(device=dname, method=method, family=family, K=k, N=n,
@@ -122,6 +127,8 @@ def main(argv=None):
     ap.add_argument("--methods", default="auction,sinkhorn,hungarian,scipy")
     ap.add_argument("--opts", default="{}",
                     help='per-method options as JSON, e.g. \'{"auction": {"sparse": 0}}\'')
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="trace one call of each method into DIR")
     ap.add_argument("--cpu-too", action="store_true",
                     help="also time on the CPU backend when the default is an accelerator")
     args = ap.parse_args(argv)
@@ -142,7 +149,8 @@ def main(argv=None):
     for dev in devices:
         for size in sizes:
             first = len(rows)
-            bench(dev, [size], methods, args.vmap, args.repeats, rows, json.loads(args.opts))
+            bench(dev, [size], methods, args.vmap, args.repeats, rows, json.loads(args.opts),
+                  args.profile)
             singles = {(r["device"], r["K"], r["N"]): r["time_ms"] for r in rows
                        if r["method"] == "auction" and r["family"] == "uniform"}
             for r in rows[first:]:

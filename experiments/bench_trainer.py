@@ -3,6 +3,8 @@
     python -m experiments.bench_trainer                        # PointUMaze, full sizes, seeds 1,16
     python -m experiments.bench_trainer --quick                # CPU smoke run (tiny sizes)
     python -m experiments.bench_trainer --env PointNMaze --seeds 1,4,16 --utd 0.5
+    python -m experiments.bench_trainer --seeds 16 \
+        --set cnml_outer_points=255 --set sac_dtype=bfloat16
 
 For each seed count S the script builds the trainer's `Runner` (vmapped over S members when
 S > 1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
@@ -10,7 +12,8 @@ piece of a round — propose, collect (E·T env steps), `sac_updates(n)` with n 
 f_φ block, one meta-NML epoch, evaluation — as the best of `--repeats` calls after a warm-up
 call (compile time reported separately). The last columns project a whole run from the
 reference schedule: per round 1 proposal, 1 collect, n SAC updates, E·T/f_every f_φ blocks,
-E·T/cnml_every meta-NML epochs, E·T/eval_every evaluations.
+E·T/cnml_every meta-NML epochs, E·T/eval_every evaluations. `--set FIELD=VALUE` overrides any
+TrainConfig field; `--profile DIR` traces one more call of each piece.
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ import time
 import jax
 import numpy as np
 
-from experiments.benchutil import int_list, write_csv
+from experiments import profile_trace
+from experiments.benchutil import int_list, overrides, write_csv
 from outpace_jax.config import TrainConfig, cpu_demo, resolve
 from outpace_jax.trainer import Program, Runner, horizon
 
@@ -43,7 +47,8 @@ def _timed(fn, state, repeats):
     return state, first, best
 
 
-def bench(config: TrainConfig, seeds: int, repeats: int) -> list[dict]:
+def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None = None
+          ) -> list[dict]:
     program = Program(config)
     cfg = program.config
     runner = Runner(program, batched=seeds > 1)
@@ -73,6 +78,15 @@ def bench(config: TrainConfig, seeds: int, repeats: int) -> list[dict]:
             continue
         print(f"  {name} ...", flush=True)  # a time-limited run shows where it stopped
         state, first, best = _timed(fn, state, repeats)
+        if profile_dir:
+            box = [state]
+
+            def once(fn=fn):  # fn donates its state: thread it through
+                box[0], out = fn(box[0])
+                return out
+
+            profile_trace.profile(once, f"{profile_dir}/{seeds}_{name.split()[0]}")
+            state = box[0]
         rows.append({"piece": name, "seeds": seeds, "first_s": first, "call_ms": best * 1e3,
                      "per_round": per, "round_ms": best * 1e3 * per})
     return rows
@@ -88,11 +102,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--csv", default="build/bench_trainer.csv")
     p.add_argument("--quick", action="store_true", help="cpu_demo sizes, 2 members at most")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="TrainConfig override (VALUE a Python literal); repeatable")
+    p.add_argument("--profile", default=None, metavar="DIR", help="trace each piece into DIR")
     args = p.parse_args(argv)
     seed_list = int_list(p, "--seeds", args.seeds)
     if not seed_list or min(seed_list) < 1 or args.repeats < 1:
         p.error("seeds and repeats must be >= 1")
-    config = TrainConfig(env=args.env, preset=args.preset, utd=args.utd)
+    sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
+    config = TrainConfig(**{"env": args.env, "preset": args.preset, "utd": args.utd, **sets})
     if args.quick:
         config = dataclasses.replace(cpu_demo(config), num_envs=4, num_goals=4,
                                      pool_trajectories=8, buffer_capacity=20_000,
@@ -108,7 +126,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for s in seed_list:
         print(head)
         print("-" * len(head))
-        got = bench(config, s, args.repeats)
+        got = bench(config, s, args.repeats, args.profile)
         for r in got:
             print(f"{r['piece']:<12} {r['seeds']:>5} {r['first_s']:>8.2f} {r['call_ms']:>10.2f} "
                   f"{r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)

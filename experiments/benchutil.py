@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
 import os
 
@@ -13,6 +14,24 @@ def int_list(parser: argparse.ArgumentParser, flag: str, text: str) -> list[int]
         return [int(v) for v in text.split(",") if v.strip()]
     except ValueError:
         parser.error(f"{flag} {text!r} must be comma-separated integers")
+
+
+def overrides(parser: argparse.ArgumentParser, items: list[str], flag: str = "--set",
+              allowed: set[str] | None = None) -> dict:
+    """['a=1', 'b=(2, 3)', 'c=text'] → {'a': 1, 'b': (2, 3), 'c': 'text'} (Python literals, else
+    the bare string); a malformed item or a key outside `allowed` is a parser error."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key or (allowed is not None and key not in allowed):
+            known = f" with KEY one of {', '.join(sorted(allowed))}" if allowed else ""
+            parser.error(f"{flag} {item!r} must be KEY=VALUE{known}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def write_csv(path: str | None, rows: list[dict]) -> None:

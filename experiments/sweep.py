@@ -39,8 +39,11 @@ class Args(TrainArgs):
 
 
 def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
-                resume: bool = False, progress: bool = True) -> list[dict]:
-    """One program: all members of `settings × seeds`; returns one summary row per member."""
+                resume: bool = False, progress: bool = True,
+                time_limit_s: float | None = None) -> list[dict]:
+    """One program: all members of `settings × seeds`; returns one summary row per member.
+    time_limit_s: stop after this much wall-clock (checkpoint, final eval, summary rows) so a
+    time-boxed sweep still ends with results and can be resumed."""
     program = Program(config)
     mems = sw.members(seeds, settings, jax.device_count(), first_seed=config.seed)
     sharding = sw.member_sharding(len(mems))
@@ -93,9 +96,14 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         bar.update(1)
         bar.set_postfix(steps=steps, success=f"{np.nanmean(np.where(live, success, np.nan)):.2f}",
                         failed=int(failed.sum()))
-        if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1:
+        out_of_time = time_limit_s is not None and time.time() - t0 > time_limit_s
+        if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist()})
             last_ckpt = steps
+        if out_of_time:
+            print(f"time limit {time_limit_s:.0f} s reached after {steps:,} env steps per "
+                  f"member; resume with --resume {out}")
+            break
     bar.close()
     final = {k: np.asarray(v) for k, v in runner.evaluate(state).items()}
     wall = time.time() - t0
@@ -169,7 +177,7 @@ def main() -> None:
         print(f"program {i}: {overrides or 'base config'} × {len(settings)} settings × "
               f"{args.seeds} seeds on {jax.device_count()} device(s) → {sub}")
         prog_rows = run_program(config, settings, args.seeds, sub,
-                                resume=args.resume is not None)
+                                resume=args.resume is not None, time_limit_s=args.time_limit_s)
         for r in prog_rows:
             r["setting"] = "-".join(filter(None, [
                 "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))

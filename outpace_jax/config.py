@@ -108,6 +108,7 @@ class TrainConfig:
     utd: float = 1.0  # SAC updates per env step
     batch_size: int = 512
     sac_hidden: tuple[int, ...] = (512, 512, 512)
+    sac_dtype: Literal["float32", "bfloat16"] = "float32"  # SAC matmul dtype (params stay f32)
     temperature_rule: Literal["sac", "clipped"] | None = None
     buffer_capacity: int = 3_000_000  # main buffer, transitions
     post_capacity: int = 300_000  # post-success buffer, transitions

@@ -73,12 +73,15 @@ class MLP(nn.Module):
     out: output width.
     activation: a name from ACTIVATIONS or a callable.
     gain: orthogonal-init gain of every layer (reference: 1.0).
+    dtype: matmul/activation dtype (None: float32). Parameters stay float32 and the output is
+    float32 either way; bfloat16 trades precision for matmul throughput on accelerators.
     """
 
     hidden: Sequence[int]
     out: int
     activation: str | Callable = "relu"
     gain: float = 1.0
+    dtype: jnp.dtype | None = None
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -86,7 +89,8 @@ class MLP(nn.Module):
         init = orthogonal(self.gain)
         for i, width in enumerate(self.hidden):
             x = nn.Dense(width, kernel_init=init, bias_init=nn.initializers.zeros,
-                         name=f"Dense_{i}")(x)
+                         dtype=self.dtype, name=f"Dense_{i}")(x)
             x = act(x)
-        return nn.Dense(self.out, kernel_init=init, bias_init=nn.initializers.zeros,
-                        name=f"Dense_{len(self.hidden)}")(x)
+        out = nn.Dense(self.out, kernel_init=init, bias_init=nn.initializers.zeros,
+                       dtype=self.dtype, name=f"Dense_{len(self.hidden)}")(x)
+        return out.astype(jnp.float32)

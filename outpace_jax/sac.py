@@ -83,6 +83,7 @@ class SACConfig:
     log_std_min: float = -10.0
     log_std_max: float = 2.0
     target_entropy: float | None = None  # None -> −action_size
+    compute_dtype: str = "float32"  # "bfloat16": bf16 matmuls, float32 params/optimiser/losses
 
     def __post_init__(self):
         if self.temperature_rule not in _TEMPERATURE_RULES:
@@ -99,6 +100,8 @@ class SACConfig:
         if len(self.hidden) == 0 or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden={self.hidden} must be a non-empty tuple of positive widths")
         object.__setattr__(self, "hidden", tuple(self.hidden))
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype={self.compute_dtype!r}; expected float32 or bfloat16")
 
     @property
     def period(self) -> int:
@@ -169,11 +172,15 @@ class SACState:
 
 
 def _actor_net(config: SACConfig, action_size: int) -> MLP:
-    return MLP(config.hidden, 2 * action_size, config.activation)
+    return MLP(config.hidden, 2 * action_size, config.activation, dtype=_dtype(config))
 
 
 def _critic_net(config: SACConfig) -> MLP:
-    return MLP(config.hidden, 1, config.activation)
+    return MLP(config.hidden, 1, config.activation, dtype=_dtype(config))
+
+
+def _dtype(config: SACConfig):
+    return jnp.bfloat16 if config.compute_dtype == "bfloat16" else None
 
 
 def _hidden_from_params(params) -> tuple[int, ...]:
@@ -193,7 +200,7 @@ def _out_size(params) -> int:
 def _actor_dist(config: SACConfig, actor_params, obs: jax.Array):
     """obs [..., O] -> (mu [..., A], log_std [..., A])."""
     out_size = _out_size(actor_params)
-    net = MLP(_hidden_from_params(actor_params), out_size, config.activation)
+    net = MLP(_hidden_from_params(actor_params), out_size, config.activation, dtype=_dtype(config))
     out = net.apply(actor_params, obs)
     mu, raw = jnp.split(out, 2, axis=-1)
     lo, hi = config.log_std_min, config.log_std_max

@@ -123,7 +123,8 @@ class Program:
         self._obs_offset, self._obs_width = offset, width
         self._goal_center, self._goal_width = center, wide
         self.sac_config = sac.SACConfig(
-            hidden=config.sac_hidden, temperature_rule=config.temperature_rule)
+            hidden=config.sac_hidden, temperature_rule=config.temperature_rule,
+            compute_dtype=config.sac_dtype)
         self.f_config = potential.PotentialConfig(
             ensemble=config.f_ensemble, hidden=config.f_hidden,
             activation=config.f_activation, reward_form=config.reward_form)

@@ -240,6 +240,20 @@ def test_vmap_equals_loop():
                                                         abs=1e-7)
 
 
+def test_unrolled_and_dense_rounds_give_the_same_answer():
+    """unroll / sparse are speed knobs: every extra round in a trip is a no-op, so prices,
+    assignment and round counts are bit-identical (vmapped, so reverse rounds run too)."""
+    batch = np.stack([make(f, K, N, s) for s, f in enumerate(["uniform", "int_ties"])])
+    ref = jax.vmap(lambda c: M.assign(c, "auction"))(batch)
+    out = jax.vmap(lambda c: M.assign(c, "auction", sparse=0, unroll=3))(batch)
+    np.testing.assert_array_equal(np.asarray(out.cols), np.asarray(ref.cols))
+    np.testing.assert_array_equal(np.asarray(out.info["prices"]), np.asarray(ref.info["prices"]))
+    np.testing.assert_array_equal(np.asarray(out.info["rounds"]), np.asarray(ref.info["rounds"]))
+    assert int(np.max(ref.info["reverse_rounds"])) > 0  # the reverse loop was exercised
+    with pytest.raises(ValueError, match="unroll"):
+        M.assign_auction(batch[0], unroll=0)
+
+
 def test_vmap_over_hyperparameters():
     c = make("uniform", K, N, seed=6)
     tols = jnp.asarray([1e-2, 1e-4])

@@ -146,6 +146,24 @@ def test_update_block_equals_repeated_update(small_state):
     assert int(sb.step) == n
 
 
+def test_bfloat16_compute_tracks_float32(small_state):
+    """compute_dtype='bfloat16' keeps float32 params and outputs; the same params give actions
+    and Q close to float32 (bf16 has 8 mantissa bits), and an update stays finite."""
+    cfg16 = sac.SACConfig(hidden=(32, 32), compute_dtype="bfloat16")
+    obs = jax.random.normal(jax.random.PRNGKey(3), (64, OBS))
+    a32 = sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True)
+    a16 = sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True, cfg16)
+    assert a16.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(a16), np.asarray(a32), atol=3e-2)
+    assert not np.allclose(np.asarray(a16), np.asarray(a32), atol=1e-7, rtol=0)  # really bf16
+    st16 = small_state.replace(config=cfg16)
+    new, m = sac.update(st16, _batch(jax.random.PRNGKey(5)), jax.random.PRNGKey(6))
+    assert all(np.isfinite(float(v)) for v in m.values())
+    assert jax.tree.leaves(new.critic_params)[0].dtype == jnp.float32
+    with pytest.raises(ValueError, match="compute_dtype"):
+        sac.SACConfig(compute_dtype="float16")
+
+
 def test_clipped_temperature_rule():
     cfg = sac.SACConfig(hidden=(16,), temperature_rule="clipped")
     hp = sac.SACHParams(alpha_step=0.1, alpha_init=0.3)

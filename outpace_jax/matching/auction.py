@@ -129,13 +129,16 @@ def _phase_end(cn, st: _State, lam, eps_final, tol, theta):
                        eps=jnp.where(done, st.eps, eps_next), phases=st.phases + 1)
 
 
-def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, sparse):
+def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, sparse,
+                   unroll):
     """The auction on a batch: cn [B, K, N], p0 [B, N], obj0 [B, K], the rest [B].
 
     Per-problem arithmetic is vmapped; the control flow is global, so whether a round sweeps
     all rows or gathers the few bidders is decided for the whole batch (a plain vmap would
     turn that lax.cond into a select and always pay for the dense sweep). A problem with no
-    bidders is a no-op in a round, and finished problems are frozen at phase ends.
+    bidders is a no-op in a round, and finished problems are frozen at phase ends. Each trip
+    of a round loop runs `unroll` rounds (the surplus ones are no-ops), because on a GPU every
+    trip (and every lax.cond) waits for its predicate on the host.
     """
     bsz, k, n = cn.shape
     eps_final = jnp.maximum(tolerance / k, EPS_FLOOR)
@@ -165,7 +168,7 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
         rows = jnp.take_along_axis(cn, jnp.minimum(idx, k - 1)[:, :, None], axis=1)
         return vfwd(cn, st, rows, idx, idx < k)
 
-    def fwd_body(st):
+    def fwd_round(st):
         act = fwd_active(st)
         nb = jnp.sum(act, axis=1)
         if sparse > 0 and sp_rows < k:
@@ -173,6 +176,11 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
         else:
             new = fwd_dense(st, act)
         return new._replace(rounds=st.rounds + (nb > 0))
+
+    def fwd_body(st):
+        for _ in range(unroll):
+            st = fwd_round(st)
+        return st
 
     def phase(st):
         st_in = st
@@ -193,7 +201,7 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
             cols = jnp.take_along_axis(cn, jnp.minimum(idx, n - 1)[:, None, :], axis=2)
             return vrev(cn, st, lam, cols, idx, idx < n)
 
-        def rev_body(st):
+        def rev_round(st):
             act = rev_active(st)
             nb = jnp.sum(act, axis=1)
             if sparse > 0 and sp_cols < n:
@@ -202,6 +210,11 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
                 new = rev_dense(st, act)
             busy = nb > 0
             return new._replace(rounds=st.rounds + busy, rev_rounds=st.rev_rounds + busy)
+
+        def rev_body(st):
+            for _ in range(unroll):
+                st = rev_round(st)
+            return st
 
         if n > k:
             st = lax.while_loop(lambda s: jnp.any(rev_active(s)), rev_body, st)
@@ -217,25 +230,26 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
 
 
 @functools.cache
-def _solver(sparse: int):
+def _solver(sparse: int, unroll: int):
     @jax.custom_batching.custom_vmap
     def solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds):
         args = (cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds)
-        out = _solve_batched(*(a[None] for a in args), sparse)
+        out = _solve_batched(*(a[None] for a in args), sparse, unroll)
         return jax.tree.map(lambda x: x[0], out)
 
     @solve.def_vmap
     def _rule(axis_size, in_batched, *args):
         args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape)
                 for a, b in zip(args, in_batched, strict=True)]
-        out = _solve_batched(*args, sparse)
+        out = _solve_batched(*args, sparse, unroll)
         return out, jax.tree.map(lambda _: True, out)
 
     return solve
 
 
-@partial(jax.jit, static_argnames=("sparse",))
-def auction_solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, *, sparse=32):
+@partial(jax.jit, static_argnames=("sparse", "unroll"))
+def auction_solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, *, sparse=32,
+                  unroll=1):
     """Core auction on a normalised cost cn [K, N] in [0, 1] (no NaN/inf), K <= N, N >= 2.
 
     p0 [N] initial prices, obj0 [K] initial candidates (N = unassigned; must be consistent and
@@ -243,13 +257,16 @@ def auction_solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, *
     max_rounds traced scalars. sparse: static; rounds with <= sparse bidders gather only those
     rows (columns) instead of sweeping the whole matrix (0: always dense). Under vmap the
     batch is solved together (custom_vmap) with that choice made for the whole batch.
+    unroll: static, rounds per loop trip (fewer host round trips on a GPU; same answer).
     Returns (state, eps_final).
     """
     args = (cn.astype(jnp.float32), jnp.asarray(p0, jnp.float32), jnp.asarray(obj0, jnp.int32),
             jnp.asarray(done0, bool), jnp.asarray(eps_init, jnp.float32),
             jnp.asarray(tolerance, jnp.float32), jnp.asarray(theta, jnp.float32),
             jnp.asarray(max_rounds, jnp.int32))
-    return _solver(int(sparse))(*args)
+    if int(unroll) < 1:
+        raise ValueError(f"unroll must be >= 1, got {unroll}")
+    return _solver(int(sparse), int(unroll))(*args)
 
 
 def _complete(obj, own, k, n):
@@ -266,9 +283,10 @@ def hungarian_cols(c: jax.Array) -> jax.Array:
     return jnp.zeros(c.shape[0], jnp.int32).at[i].set(j.astype(jnp.int32))
 
 
-@partial(jax.jit, static_argnames=("fallback", "detect_degenerate", "warm_topk", "sparse"))
+@partial(jax.jit, static_argnames=("fallback", "detect_degenerate", "warm_topk", "sparse",
+                                   "unroll"))
 def _auction_impl(cost, tolerance, eps_init, theta, max_rounds, init_prices, *, fallback,
-                  detect_degenerate, warm_topk, sparse):
+                  detect_degenerate, warm_topk, sparse, unroll):
     k, n = cost.shape
     pr = _core.prepare(cost)
     if n == 1:
@@ -292,7 +310,7 @@ def _auction_impl(cost, tolerance, eps_init, theta, max_rounds, init_prices, *, 
     p0 = jnp.where(degenerate, pr.topk_prices, p0)
     obj0 = jnp.where(degenerate, pr.topk_cols, n)
     st, eps_final = auction_solve(pr.cn, p0, obj0, degenerate, eps_init, tol, theta,
-                                  max_rounds, sparse=sparse)
+                                  max_rounds, sparse=sparse, unroll=unroll)
     converged = ~st.capped & jnp.all(st.obj < n)
     cols = _complete(st.obj, st.own, k, n)
     prices = st.p * pr.scale
@@ -329,7 +347,7 @@ def _info_empty(pr):
 
 def assign_auction(cost, *, tolerance=1e-4, eps_init=0.2, theta=5.0, max_rounds=20_000,
                    init_prices=None, fallback=True, detect_degenerate=True, warm_topk=False,
-                   sparse=32, validate=True) -> _core.Assignment:
+                   sparse=32, unroll=1, validate=True) -> _core.Assignment:
     """Auction assignment of cost [K, N] (K <= N): near-optimal, certified.
 
     tolerance: target total gap as a fraction of the cost scale R (R = finite cost range after
@@ -343,6 +361,7 @@ def assign_auction(cost, *, tolerance=1e-4, eps_init=0.2, theta=5.0, max_rounds=
 
     info: rounds, reverse_rounds, phases, eps_final (cost units), degenerate, fallback_used,
     n_invalid (NaN/-inf entries, treated as forbidden), n_forbidden (+inf), scale, prices [N].
+    sparse, unroll: static speed knobs, same answer (see `auction_solve`).
     """
     _core.check_shape(cost)
     _core.check_values(cost, validate)
@@ -351,4 +370,4 @@ def assign_auction(cost, *, tolerance=1e-4, eps_init=0.2, theta=5.0, max_rounds=
         init_prices = jnp.asarray(init_prices, jnp.float32)
     return _auction_impl(cost, tolerance, eps_init, theta, max_rounds, init_prices,
                          fallback=fallback, detect_degenerate=detect_degenerate,
-                         warm_topk=warm_topk, sparse=sparse)
+                         warm_topk=warm_topk, sparse=sparse, unroll=unroll)
