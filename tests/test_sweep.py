@@ -1,5 +1,6 @@
-"""Sweeps: grid parsing, member padding, memory guard, and the sharded program equal to the
-unsharded one to float32 rounding (not bit for bit: see the sharded test)."""
+"""Sweeps: grid parsing, member padding, memory guard, the sharded program equal to the
+unsharded one to float32 rounding (not bit for bit: see the sharded test), and a member equal
+to its seed run alone."""
 
 
 import jax
@@ -75,3 +76,28 @@ def test_sharded_sweep_matches_unsharded():
     one = step(es, act).obs
     two = step(jax.device_put(es, sharding), jax.device_put(act, sharding)).obs
     np.testing.assert_allclose(np.asarray(one), np.asarray(two), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_member_equals_same_seed_alone():
+    """A member is the same run as its seed and setting alone: bit for bit at init; after a
+    round (collect, f_φ, eval) to float32 rounding only: XLA orders the batched f_φ
+    bias-gradient sum differently (measured 1.3e-5 on one leaf), and Adam's first steps
+    (≈ lr · sign(g)) can turn that into up to lr = 3e-4 on a parameter whose gradient is ≈ 0."""
+    program = Program(TINY)
+    mems = sw.members(2, [{"sac_lr": 1e-4}, {"sac_lr": 3e-4}], n_devices=1)
+    hp = sw.stack_hparams(program.default_hparams(), mems)
+    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    batched, alone = Runner(program, batched=True), Runner(program)
+    i = 3
+    state = batched.init(keys, hp)
+    solo = alone.init(keys[i], jax.tree.map(lambda x: x[i], hp))
+    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(solo), strict=True):
+        np.testing.assert_array_equal(np.asarray(x)[i], np.asarray(y))
+    state, m = batched.train_round(state, schedule(TINY, 0))
+    solo, m_solo = alone.train_round(solo, schedule(TINY, 0))
+    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(solo), strict=True):
+        np.testing.assert_allclose(np.asarray(x)[i], np.asarray(y), rtol=1e-4, atol=1e-3)
+    for k in m_solo:
+        np.testing.assert_allclose(np.asarray(m[k])[i], np.asarray(m_solo[k]), rtol=1e-4,
+                                   atol=1e-5, err_msg=k)
