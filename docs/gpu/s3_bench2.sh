@@ -9,9 +9,9 @@ run() {  # name timeout_s command...
   echo "=== $name rc=${PIPESTATUS[0]} ($(date +%T))" | tee -a "$OUT/$name.log"
 }
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee "$OUT/card.txt"
-run envs_point_iter2 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
-  --set solver_iterations=2 --set ls_iterations=4 --csv "$OUT/envs_point_iter2.csv"
 run learners 85 python -m experiments.bench_learners --seeds 1,16 --dtype float32,bfloat16 \
   --variants block --no-f --steps 1000 --profile $P/learn --csv "$OUT/learners.csv"
 run envs_ant_sawyer 90 python -m experiments.bench_envs --envs AntUMaze,SawyerPegPush --batch 32768 \
   --steps 50 --raw --profile $P/envs --csv "$OUT/envs_ant_sawyer.csv"
+run envs_point_iter2 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
+  --set solver_iterations=2 --set ls_iterations=4 --csv "$OUT/envs_point_iter2.csv"
