@@ -122,10 +122,10 @@ class TrainConfig:
     f_steps: int = 10
     f_batch: int = 512
     reward: Literal["potential", "sparse"] = "potential"
-    reward_form: Literal["paper", "official"] | None = None
-    # Upper clip of the paper-form reward f(s′,g) − f(g,g). f should peak at g, so positive
-    # values are fitting errors; unclipped, a 120k-step CPU run had 30% positive rewards (up to
-    # +12) and its critic diverged (Q mean +93). None: no clip.
+    reward_form: Literal["paper", "official", "scaled"] | None = None
+    # Upper clip of the paper-form (and "scaled") reward f(s′,g) − f(g,g). f should peak at g,
+    # so positive values are fitting errors; unclipped, a 120k-step CPU run had 30% positive
+    # rewards (up to +12) and its critic diverged (Q mean +93). None: no clip.
     reward_max: float | None = 0.0
     cnml_hidden: tuple[int, ...] = (2048, 2048)
     cnml_every: int = 3000  # env steps between meta-NML epochs

@@ -18,7 +18,11 @@ Paper vs reference code (SPEC §2):
 - activation "relu", bound b = 1 (paper, default) | "tanh", b = 0.1 (reference; config/hparams);
 - reward_form "paper": r = f(s′, g) − f(g, g) (the potential difference r = f(s) − f(s_g))
   | "official": r = (f(s′, g) − (max + 0.1)) / (2(std + 0.1)), with max and std of f over a
-  sample, set by `refresh_stats` (call it after each training block).
+  sample, set by `refresh_stats` (call it after each training block)
+  | "scaled" (ours, not in either): the paper's difference on the official scale,
+  r = (f(s′, g) − f(g, g)) / (2(std + 0.1)). With b = 1 the paper form grows like the number of
+  steps to the goal (tens per step in a maze), which a γ = 0.99 critic struggles to regress;
+  this keeps the paper's reference point f(g, g) and removes the scale.
 
 Inputs are whatever the caller passes (the trainer applies SPEC's goal-space scaling first).
 """
@@ -52,7 +56,7 @@ __all__ = [
     "reward",
 ]
 
-_REWARD_FORMS = ("paper", "official")
+_REWARD_FORMS = ("paper", "official", "scaled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,7 +66,7 @@ class PotentialConfig:
     ensemble: int = 5
     hidden: tuple[int, ...] = (64, 64)
     activation: str = "relu"  # paper; the reference code ends up with "tanh"
-    reward_form: str = "paper"  # "paper" | "official"
+    reward_form: str = "paper"  # "paper" | "official" | "scaled"
 
     def __post_init__(self):
         if self.ensemble < 1:
@@ -253,4 +257,6 @@ def reward(state: PotentialState, next_ag: jax.Array, goal: jax.Array) -> jax.Ar
     f = value(state, next_ag, goal)
     if state.config.reward_form == "paper":
         return f - value(state, goal, goal)
+    if state.config.reward_form == "scaled":
+        return (f - value(state, goal, goal)) / (2.0 * (state.stat_std + 0.1))
     return (f - (state.stat_max + 0.1)) / (2.0 * (state.stat_std + 0.1))

@@ -311,7 +311,7 @@ class Program:
             return s.success.astype(jnp.float32) - 1.0
         r = potential.reward(state.potential, self.scale_goal(s.next_ag),
                              self.scale_goal(s.goal))
-        if self.config.reward_form == "paper" and self.config.reward_max is not None:
+        if self.config.reward_form != "official" and self.config.reward_max is not None:
             r = jnp.minimum(r, self.config.reward_max)
         return r
 

@@ -1,6 +1,8 @@
 """f_φ: Eq. 5 against a hand computation; on a chain with known steps-to-goal, the trained
 potential orders states by temporal distance and keeps |f(s′) − f(s)| near the bound b."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -108,6 +110,9 @@ def test_rewards(trained):
     want = (f - (f.max() + 0.1)) / (2 * (f.std() + 0.1))
     np.testing.assert_allclose(np.asarray(potential.reward(off, batch.next_ag, batch.goal)),
                                want, rtol=1e-4, atol=1e-5)
+    scaled = off.replace(config=dataclasses.replace(off.config, reward_form="scaled"))
+    np.testing.assert_allclose(np.asarray(potential.reward(scaled, batch.next_ag, batch.goal)),
+                               (f - fg) / (2 * (f.std() + 0.1)), rtol=1e-4, atol=1e-5)
     # closer to the goal → larger reward (paper form)
     r = np.asarray(potential.reward(st, batch.next_ag, batch.goal))
     _, (i, j, k) = _chain_batch()
