@@ -61,16 +61,17 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
     state = runner.init(keys, hp)
     per_round = cfg.num_envs * program.T
     n_sac = int(round(cfg.utd * per_round))
+    fns = runner.pieces(n_sac, cfg.f_steps)
     for _ in range(2):
-        state, _ = runner._collect[True](state)
-    state, _ = runner._cnml(state)
+        state, _ = fns["collect_random"](state)
+    state, _ = fns["cnml_epoch"](state)
     pieces = {
-        "propose": (runner._propose, 1.0),
-        "collect": (runner._collect[False], 1.0),
-        f"sac x{n_sac}": (runner._sac(n_sac), 1.0 if n_sac else 0.0),
-        f"f_phi x{cfg.f_steps}": (runner._f(cfg.f_steps), per_round / cfg.f_every),
-        "cnml epoch": (runner._cnml, per_round / cfg.cnml_every),
-        "evaluate": (lambda s: (s, runner._eval(s)), per_round / cfg.eval_every),
+        "propose": (fns["propose"], 1.0),
+        "collect": (fns["collect"], 1.0),
+        f"sac x{n_sac}": (fns["sac"], 1.0 if n_sac else 0.0),
+        f"f_phi x{cfg.f_steps}": (fns["f_phi"], per_round / cfg.f_every),
+        "cnml epoch": (fns["cnml_epoch"], per_round / cfg.cnml_every),
+        "evaluate": (fns["evaluate"], per_round / cfg.eval_every),
     }
     rows = []
     for name, (fn, per) in pieces.items():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -464,3 +465,11 @@ class Runner:
 
     def evaluate(self, state: TrainState) -> dict:
         return self._eval(state)
+
+    def pieces(self, sac_updates: int, f_steps: int) -> dict[str, Callable]:
+        """The jitted pieces of a round by name, each state -> (state, metrics) with the state
+        donated: what a benchmark or a profiler times one at a time."""
+        return {"propose": self._propose, "collect_random": self._collect[True],
+                "collect": self._collect[False], "sac": self._sac(sac_updates),
+                "f_phi": self._f(f_steps), "cnml_epoch": self._cnml,
+                "evaluate": lambda s: (s, self._eval(s))}

@@ -61,12 +61,13 @@ def test_sharded_sweep_matches_unsharded():
     assert all(np.all(np.isfinite(np.asarray(v))) for v in m.values())
     host = jax.device_get(state)
     a, b = jax.device_put(host), jax.device_put(host, sharding)
-    for fn in (runner._sac(4), runner._f(2)):
+    fns = runner.pieces(sac_updates=4, f_steps=2)
+    for fn in (fns["sac"], fns["f_phi"]):
         (a, ma), (b, mb) = fn(a), fn(b)
         for k in ma:
             np.testing.assert_allclose(np.asarray(ma[k]), np.asarray(mb[k]), rtol=1e-5,
                                        atol=1e-7, err_msg=k)
-    (_, ma), (_, mb) = runner._cnml(a), runner._cnml(b)
+    (_, ma), (_, mb) = fns["cnml_epoch"](a), fns["cnml_epoch"](b)
     for k in ma:
         np.testing.assert_allclose(np.asarray(ma[k]), np.asarray(mb[k]), rtol=1e-5, err_msg=k)
     env = program.env
