@@ -1,6 +1,6 @@
 #!/bin/bash
-# Session 3, the GPU call that ran: every benchmark with a bar, each under its own time limit,
-# logs in $OUT (s3_bench1.sh / s3_bench2.sh are the longer two-call version).
+# One GPU call (about 510 s; device tool, carry [".whl"]): every benchmark with a bar, most
+# important first, each under its own time limit, logs and CSVs in $OUT, profiles printed.
 source .whl/install.sh
 P=/tmp/prof
 run() {  # name timeout_s command...
@@ -24,3 +24,5 @@ run envs_ant_sawyer 75 python -m experiments.bench_envs --envs AntUMaze,SawyerPe
 run matching_unroll 40 python -m experiments.bench_matching --sizes 200x2000 --vmap 32 \
   --repeats 10 --methods auction --opts '{"auction": {"sparse": 0, "unroll": 4}}' \
   --csv "$OUT/matching_unroll.csv"
+run envs_point_iter2 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
+  --set solver_iterations=2 --set ls_iterations=4 --csv "$OUT/envs_point_iter2.csv"

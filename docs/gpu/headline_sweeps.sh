@@ -1,5 +1,5 @@
 #!/bin/bash
-# Session 3, GPU call B: the paper's headline on one card — PointUMaze, PointNMaze and
+# One GPU call (about 570 s): the paper's headline on one card — PointUMaze, PointNMaze and
 # PointSpiralMaze, 5 seeds each, one vmapped program per maze, the three programs side by side
 # (30% of the card's memory each), time-boxed; metrics are copied to $OUT as they are written.
 source .whl/install.sh
