@@ -126,13 +126,8 @@ def time_program(run, states, batches, steps, repeats, profile_dir=None):
     if not bool(jnp.all(jnp.isfinite(out))):
         raise RuntimeError("non-finite losses in the benchmark run")
     if profile_dir:
-        box = [states]
-
-        def once():  # the state argument is donated: thread it through
-            box[0], o = compiled(box[0], batches, jax.random.key(repeats + 1))
-            return o
-
-        profile_trace.profile(once, profile_dir)
+        key = jax.random.key(repeats + 1)
+        profile_trace.profile_step(lambda s: compiled(s, batches, key), states, profile_dir)
     return compile_s, best
 
 
@@ -192,14 +187,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     hid_s = "x".join(str(h) for h in cfg.hidden)
     for variant, c_sac in [] if args.no_sac else [(v, c) for c in cfgs for v in variants]:
-        if c_sac.compute_dtype != "float32":
-            variant = f"{variant}-bf16"
+        label = variant if c_sac.compute_dtype == "float32" else f"{variant}-bf16"
         for s in seed_list:
-            run, st, bt, n = sac_program(c_sac, s, batch, steps, variant.split("-")[0],
-                                         args.unroll)
-            prof = args.profile and f"{args.profile}/sac_{variant}_{s}"
+            run, st, bt, n = sac_program(c_sac, s, batch, steps, variant, args.unroll)
+            prof = args.profile and f"{args.profile}/sac_{label}_{s}"
             c, t = time_program(run, st, bt, n, repeats, prof)
-            record("sac", variant, s, batch, hid_s, n, c, t)
+            record("sac", label, s, batch, hid_s, n, c, t)
     if not args.no_f:
         for s in seed_list:
             run, st, bt, n = f_program(s, f_batch, steps, args.unroll)

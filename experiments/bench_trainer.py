@@ -80,14 +80,8 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
         print(f"  {name} ...", flush=True)  # a time-limited run shows where it stopped
         state, first, best = _timed(fn, state, repeats)
         if profile_dir:
-            box = [state]
-
-            def once(fn=fn):  # fn donates its state: thread it through
-                box[0], out = fn(box[0])
-                return out
-
-            profile_trace.profile(once, f"{profile_dir}/{seeds}_{name.split()[0]}")
-            state = box[0]
+            trace_dir = f"{profile_dir}/{seeds}_{name.split()[0]}"
+            state = profile_trace.profile_step(fn, state, trace_dir)
         rows.append({"piece": name, "seeds": seeds, "first_s": first, "call_ms": best * 1e3,
                      "per_round": per, "round_ms": best * 1e3 * per})
     return rows

@@ -121,6 +121,19 @@ def profile(fn: Callable[[], object], log_dir: str, top: int = 12) -> dict:
     return summarize(capture(fn, log_dir), top=top)
 
 
+def profile_step(step: Callable, state, log_dir: str, top: int = 12):
+    """`profile` of one call of step: state -> (state, out) whose state argument is donated;
+    → the new state (the old one is consumed), so the caller can carry on with it."""
+    box = [state]
+
+    def once():
+        box[0], out = step(box[0])
+        return out
+
+    profile(once, log_dir, top)
+    return box[0]
+
+
 if __name__ == "__main__":
     for p in sys.argv[1:] or ["build/profile"]:
         summarize(p)
