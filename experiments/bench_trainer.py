@@ -28,7 +28,7 @@ import numpy as np
 
 from experiments import profile_trace
 from experiments.benchutil import int_list, overrides, write_csv
-from outpace_jax.config import TrainConfig, cpu_demo, resolve
+from outpace_jax.config import TrainConfig, cpu_smoke, resolve
 from outpace_jax.trainer import Program, Runner, horizon
 
 
@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--steps", type=int, default=500_000, help="env steps of the projected run")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--csv", default="build/bench_trainer.csv")
-    p.add_argument("--quick", action="store_true", help="cpu_demo sizes, 2 members at most")
+    p.add_argument("--quick", action="store_true", help="cpu_smoke sizes, 2 members at most")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="TrainConfig override (VALUE a Python literal); repeatable")
     p.add_argument("--profile", default=None, metavar="DIR", help="trace each piece into DIR")
@@ -107,9 +107,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
     config = TrainConfig(**{"env": args.env, "preset": args.preset, "utd": args.utd, **sets})
     if args.quick:
-        config = dataclasses.replace(cpu_demo(config), num_envs=4, num_goals=4,
-                                     pool_trajectories=8, buffer_capacity=20_000,
-                                     post_capacity=5_000)
+        config = cpu_smoke(config)
         seed_list = [min(s, 2) for s in seed_list]
     config = resolve(config)
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)

@@ -228,3 +228,10 @@ def cpu_demo(config: TrainConfig) -> TrainConfig:
         cnml_points=128, cnml_outer_points=256, eval_every=10_000,
         buffer_capacity=200_000, post_capacity=50_000,
     )
+
+
+def cpu_smoke(config: TrainConfig) -> TrainConfig:
+    """`cpu_demo` nets with the fewest envs and the smallest buffers: a seconds-long smoke run
+    of every piece (benchmarks' --quick, the batched-init regression test)."""
+    return dataclasses.replace(cpu_demo(config), num_envs=4, num_goals=4, pool_trajectories=8,
+                               buffer_capacity=20_000, post_capacity=5_000)

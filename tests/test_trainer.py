@@ -146,15 +146,13 @@ def test_batched_init_on_one_cpu_device_does_not_hang():
     import sys
 
     child = """if True:
-        import dataclasses, os
+        import os
         os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:2])
         import jax
         import numpy as np
-        from outpace_jax.config import TrainConfig, cpu_demo
+        from outpace_jax.config import TrainConfig, cpu_smoke
         from outpace_jax.trainer import Program, Runner
-        config = dataclasses.replace(cpu_demo(TrainConfig()), num_envs=4, num_goals=4,
-                                     pool_trajectories=8, buffer_capacity=20_000,
-                                     post_capacity=5_000)
+        config = cpu_smoke(TrainConfig())
         program = Program(config)
         hp = jax.tree.map(lambda x: np.stack([x, x]), program.default_hparams())
         state = Runner(program, batched=True).init(jax.random.split(jax.random.PRNGKey(0), 2), hp)
