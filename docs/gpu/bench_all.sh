@@ -1,28 +1,32 @@
 #!/bin/bash
 # One GPU call (about 510 s; device tool, carry [".whl"]): every benchmark with a bar, most
-# important first, each under its own time limit, logs and CSVs in $OUT, profiles printed.
+# important first, each under its own time limit, profiles printed. The device tool returns at
+# most 8 files, so every log goes to $OUT/bench.log and the CSVs are re-packed into $OUT/csv.tgz
+# after each step (a step killed at its limit loses nothing written before it).
 source .whl/install.sh
-P=/tmp/prof
+P=/tmp/prof R=/tmp/res
+mkdir -p $R
 run() {  # name timeout_s command...
   local name=$1 t=$2; shift 2
-  echo "=== $name: $* ($(date +%T))" | tee -a "$OUT/$name.log"
-  timeout "$t" "$@" 2>&1 | grep -v "Failed to import warp" | tee -a "$OUT/$name.log" | tail -n 60
-  echo "=== $name rc=${PIPESTATUS[0]} ($(date +%T))" | tee -a "$OUT/$name.log"
+  echo "=== $name: $* ($(date +%T))" | tee -a "$OUT/bench.log"
+  timeout "$t" "$@" 2>&1 | grep -v "Failed to import warp" | tee -a "$OUT/bench.log" | tail -n 60
+  echo "=== $name rc=${PIPESTATUS[0]} ($(date +%T))" | tee -a "$OUT/bench.log"
+  tar -czf "$OUT/csv.tgz" -C $R .
 }
-nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee "$OUT/card.txt"
+nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv | tee -a "$OUT/bench.log"
 run matching 90 python -m experiments.bench_matching --sizes 200x2000,1024x8192 --vmap 32 \
-  --repeats 10 --methods auction,scipy --profile $P/match --csv "$OUT/matching.csv"
+  --repeats 10 --methods auction,scipy --profile $P/match --csv "$R/matching.csv"
 run cnml 130 python experiments/bench_cnml.py --queries 2600,10000,100000 --impls naive,fast-dense \
   --precisions highest,TF32_TF32_F32_X3,BF16_BF16_F32_X3 --naive-max-q 2600 --no-train \
-  --repeats 5 --csv "$OUT/cnml.csv"
+  --repeats 5 --csv "$R/cnml.csv"
 run envs_point 50 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
-  --raw --profile $P/envs --csv "$OUT/envs_point.csv"
+  --raw --profile $P/envs --csv "$R/envs_point.csv"
 run learners 75 python -m experiments.bench_learners --seeds 1,16 --dtype float32,bfloat16 \
-  --variants block --no-f --steps 1000 --profile $P/learn --csv "$OUT/learners.csv"
+  --variants block --no-f --steps 1000 --profile $P/learn --csv "$R/learners.csv"
 run envs_ant_sawyer 75 python -m experiments.bench_envs --envs AntUMaze,SawyerPegPush --batch 32768 \
-  --steps 50 --raw --profile $P/envs --csv "$OUT/envs_ant_sawyer.csv"
+  --steps 50 --raw --profile $P/envs --csv "$R/envs_ant_sawyer.csv"
 run matching_unroll 40 python -m experiments.bench_matching --sizes 200x2000 --vmap 32 \
   --repeats 10 --methods auction --opts '{"auction": {"sparse": 0, "unroll": 4}}' \
-  --csv "$OUT/matching_unroll.csv"
+  --csv "$R/matching_unroll.csv"
 run envs_point_iter2 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
-  --set solver_iterations=2 --set ls_iterations=4 --csv "$OUT/envs_point_iter2.csv"
+  --set solver_iterations=2 --set ls_iterations=4 --csv "$R/envs_point_iter2.csv"

@@ -1,19 +1,28 @@
 #!/bin/bash
-# One GPU call (about 570 s): the paper's headline on one card — PointUMaze, PointNMaze and
-# PointSpiralMaze, 5 seeds each, one vmapped program per maze, the three programs side by side
-# (30% of the card's memory each), time-boxed; metrics are copied to $OUT as they are written.
+# One GPU call (about 570 s): first where a round's time goes for 1 and 16 seeds (the #8 bar),
+# then the paper's headline on one card — PointUMaze, PointNMaze and PointSpiralMaze, 5 seeds
+# each, one vmapped program per maze, the three programs side by side (30% of the card's memory
+# each), time-boxed to what is left of END seconds. The device tool returns at most 8 files, so
+# the sweeps' metrics are re-packed into $OUT/sw.tgz every 20 s.
 source .whl/install.sh
-LIMIT=${LIMIT:-480}
-COMMON="--seeds 5 --preset official --utd 0.5 --total-env-steps 1000000 --cnml-outer-points 255 \
-  --checkpoint-every 100000000 --time-limit-s $LIMIT"
+END=${END:-570}
+PRESET="--preset official --utd 0.5"
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
+if [ "${TRAINER:-1}" = 1 ]; then
+  timeout 200 python -m experiments.bench_trainer --seeds 1,16 $PRESET --set cnml_outer_points=255 \
+    --repeats 2 --csv /tmp/bench_trainer.csv 2>&1 | grep -v "warp" | tee "$OUT/bench_trainer.log"
+fi
+LIMIT=$((END - SECONDS - 80))
+echo "sweep time limit ${LIMIT} s"
+COMMON="--seeds 5 $PRESET --total-env-steps 1000000 --cnml-outer-points 255 \
+  --checkpoint-every 100000000 --time-limit-s $LIMIT"
 sync_out() {
   (cd /tmp/sw 2>/dev/null && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
-    -o -name curves.png -o -name config.json \) | tar -cf - -T - | tar -C "$OUT/sw" -xf -)
+    -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
-mkdir -p /tmp/sw "$OUT/sw"
+mkdir -p /tmp/sw
 for env in PointUMaze PointNMaze PointSpiralMaze; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $((LIMIT + 75)) python -m experiments.sweep --env $env \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $((LIMIT + 70)) python -m experiments.sweep --env $env \
     $COMMON --out /tmp/sw/$env > "$OUT/$env.log" 2>&1 &
 done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
