@@ -30,3 +30,10 @@ run matching_unroll 40 python -m experiments.bench_matching --sizes 200x2000 --v
   --csv "$R/matching_unroll.csv"
 run envs_point_iter2 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
   --set solver_iterations=2 --set ls_iterations=4 --csv "$R/envs_point_iter2.csv"
+# Each lax.while_loop trip costs a device-to-host copy of its predicate; CUDA-graph conditional
+# nodes keep the auction's loops on the device.
+CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+run matching_cmdbuf 40 env XLA_FLAGS="$XLA_FLAGS $CMDBUF" python -m experiments.bench_matching \
+  --sizes 200x2000 --vmap 32 --repeats 10 --methods auction --csv "$R/matching_cmdbuf.csv"
+run envs_ant_dt 35 python -m experiments.bench_envs --envs AntUMaze --batch 32768 --steps 50 \
+  --set timestep=0.01 --set frame_skip=5 --csv "$R/envs_ant_dt.csv"
