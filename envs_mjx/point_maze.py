@@ -26,7 +26,7 @@ model's choices):
   runs the same scripted episodes under these fast physics and under REFERENCE_PHYSICS (RK4,
   per-cell boxes, arrow collisions, default solver) and checks that success and the
   first-success step agree.
-- Solver: Newton, 4 iterations, 8 line-search iterations, dense Jacobian, eulerdamp off (there is
+- Solver: Newton, 2 iterations, 4 line-search iterations, dense Jacobian, eulerdamp off (there is
   no joint damping, so eulerdamp would do nothing but cost). `max_contact_points` = 3 keeps the
   deepest 3 contacts: the floor and at most 2 walls (a corner) are all that a sphere of
   diameter 1 can touch in a 4-unit corridor, even pushed 1.1 deep into one wall by a kinematic
@@ -41,6 +41,14 @@ first-success steps identical (U 33, N 59, Spiral 83; mean gap 0). Not reproduce
 wall-pushing episodes, where the physics step meets a deep contact before the manual check
 pulls the point back; there the mean |velocity| in the observation is ≈ 3.9 (fast) vs ≈ 1.6
 (reference) in the U maze, most of it from the merged wall geometry (walls="cells": 2.3).
+
+Solver iterations (session 4): 2 Newton / 4 line-search iterations instead of 4 / 8 change
+none of the figures above beyond noise — scripted success and first-success steps identical in
+all three mazes; wall-pushing mean |velocity| U / N / Spiral 3.69 / 3.54 / 3.50 (4 / 8: 3.93 /
+3.93 / 3.56; reference 1.61 / 1.66 / 1.70), |Δxy| to the reference after 10 wall-pushing steps
+0.059 / 0.059 / 0.087 (4 / 8: 0.051 / 0.051 / 0.077) — and raise the full env step on an H200
+from 25.6M to 42.4M env steps/s at 131,072 envs: the Newton solver's batched Cholesky
+(potrf + trsm) was 40% of the GPU time.
 """
 
 from __future__ import annotations
@@ -88,8 +96,8 @@ class PointMazeConfig:
     walls: str = "merged"  # "merged": 4 planes + merged boxes | "cells": a box per wall cell
     arrow_collides: bool = False  # reference: True
     floor_contact: bool = True
-    solver_iterations: int = 4  # reference (MuJoCo default): 100
-    ls_iterations: int = 8  # reference (MuJoCo default): 50
+    solver_iterations: int = 2  # reference (MuJoCo default): 100; see the slow physics test
+    ls_iterations: int = 4  # reference (MuJoCo default): 50
     max_contact_points: int = 3  # −1: no cap (reference)
     eulerdamp: bool = False
     wall_radius: float = 0.4  # manual check: lines this far outside the wall faces

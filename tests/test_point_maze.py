@@ -564,3 +564,7 @@ def test_euler_matches_reference_physics_outcomes(name, ro):
         f"{name} wall-pushing: |Δxy| after 10 steps {d[9].mean():.3f}, at the end "
         f"{d[-1].mean():.3f}; mean |velocity| {vel}; max |velocity| {vmax}"
     )
+    # Wall behaviour stays that of the reference up to contact noise (measured with the default
+    # 2 / 4 solver iterations: ratio ≤ 2.3, |Δxy| ≤ 0.09): the guard on cutting iterations.
+    assert vel["fast"] <= 3.0 * vel["ref"], vel
+    assert d[9].mean() <= 0.15, d[9].mean()
