@@ -28,8 +28,9 @@ run envs_ant_sawyer 75 python -m experiments.bench_envs --envs AntUMaze,SawyerPe
 run matching_unroll 40 python -m experiments.bench_matching --sizes 200x2000 --vmap 32 \
   --repeats 10 --methods auction --opts '{"auction": {"sparse": 0, "unroll": 4}}' \
   --csv "$R/matching_unroll.csv"
-run envs_point_iter2 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
-  --set solver_iterations=2 --set ls_iterations=4 --csv "$R/envs_point_iter2.csv"
+# the solver setting before session 4 (4 / 8), next to the default row above
+run envs_point_iter4 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
+  --set solver_iterations=4 --set ls_iterations=8 --csv "$R/envs_point_iter4.csv"
 # Each lax.while_loop trip costs a device-to-host copy of its predicate; CUDA-graph conditional
 # nodes keep the auction's loops on the device.
 CMDBUF="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
