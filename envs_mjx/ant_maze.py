@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs_mjx.base import GoalEnv, GoalEnvSpec, State, register
+from envs_mjx.base import GoalEnv, GoalEnvSpec, State, check_solver, register
 from envs_mjx.maze_layout import U_MAZE, MazeLayout
 
 __all__ = [
@@ -99,6 +99,7 @@ class AntUMazeConfig:
     integrator: str = "euler"  # "euler" | "rk4" (reference) | "implicitfast"
     contacts: str = "fast"  # "fast": torso + lower legs only; "all": every ant geom (reference)
     max_contact_points: int = 8  # −1: keep every candidate contact
+    solver: str = "Newton"  # or "CG" (no factorisation)
     solver_iterations: int = 4
     ls_iterations: int = 8
     eulerdamp: bool = True
@@ -112,6 +113,7 @@ class AntUMazeConfig:
             raise ValueError(f"integrator {self.integrator!r} not in {tuple(_INTEGRATORS)}")
         if self.contacts not in _CONTACTS:
             raise ValueError(f"contacts {self.contacts!r} not in {_CONTACTS}")
+        check_solver(self.solver)
         for name in ("solver_iterations", "ls_iterations", "frame_skip", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be ≥ 1")
@@ -189,7 +191,7 @@ def ant_maze_xml(config: AntUMazeConfig = AntUMazeConfig()) -> str:
     return f"""<mujoco model="ant_u_maze">
   <compiler angle="degree" inertiafromgeom="true"/>
   <option timestep="{config.timestep}" integrator="{_INTEGRATORS[config.integrator]}"
-          solver="Newton" iterations="{config.solver_iterations}"
+          solver="{config.solver}" iterations="{config.solver_iterations}"
           ls_iterations="{config.ls_iterations}" jacobian="dense">
     <flag eulerdamp="{eulerdamp}"/>
   </option>
@@ -314,6 +316,7 @@ OFFICIAL = dict(
     integrator="rk4",
     contacts="all",
     max_contact_points=-1,
+    solver="Newton",
     solver_iterations=100,
     ls_iterations=50,
     timestep=0.01,

@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-__all__ = ["GoalEnv", "GoalEnvSpec", "State", "register", "make", "names", "auto_reset"]
+__all__ = ["GoalEnv", "GoalEnvSpec", "State", "register", "make", "names", "auto_reset",
+           "SOLVERS", "check_solver"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +52,17 @@ class GoalEnvSpec:
                 raise ValueError(
                     f"{self.name}: {field} must have action_size={self.action_size} entries"
                 )
+
+
+# MuJoCo constraint solvers that MJX implements (MJCF `solver` names). Newton factorises a
+# Hessian every iteration (batched Cholesky on the GPU); CG needs none, at more iterations.
+SOLVERS = ("Newton", "CG")
+
+
+def check_solver(solver: str) -> None:
+    """Raise ValueError naming `solver` unless MJX implements it."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver {solver!r} not in {SOLVERS}")
 
 
 def _physics_context():

@@ -96,6 +96,7 @@ class PointMazeConfig:
     walls: str = "merged"  # "merged": 4 planes + merged boxes | "cells": a box per wall cell
     arrow_collides: bool = False  # reference: True
     floor_contact: bool = True
+    solver: str = "Newton"  # or "CG" (no factorisation)
     solver_iterations: int = 2  # reference (MuJoCo default): 100; see the slow physics test
     ls_iterations: int = 4  # reference (MuJoCo default): 50
     max_contact_points: int = 3  # −1: no cap (reference)
@@ -110,6 +111,7 @@ class PointMazeConfig:
             raise ValueError(f"integrator {self.integrator!r} not in ('euler', 'rk4')")
         if self.walls not in ("merged", "cells"):
             raise ValueError(f"walls {self.walls!r} not in ('merged', 'cells')")
+        base.check_solver(self.solver)
         if self.solver_iterations < 1 or self.ls_iterations < 1:
             raise ValueError(
                 f"solver_iterations={self.solver_iterations}, ls_iterations="
@@ -124,6 +126,7 @@ REFERENCE_PHYSICS: dict[str, Any] = dict(
     integrator="rk4",
     walls="cells",
     arrow_collides=True,
+    solver="Newton",
     solver_iterations=100,
     ls_iterations=50,
     max_contact_points=-1,
@@ -174,7 +177,7 @@ def build_mjcf(layout: MazeLayout, cfg: PointMazeConfig) -> str:
     wall_xml = "\n    ".join(walls)
     return f"""<mujoco model="point_maze">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.02" integrator="{integrator}" solver="Newton" jacobian="dense"
+  <option timestep="0.02" integrator="{integrator}" solver="{cfg.solver}" jacobian="dense"
           iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}">
     <flag eulerdamp="{eulerdamp}"/>
   </option>

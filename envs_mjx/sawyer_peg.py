@@ -157,6 +157,7 @@ class SawyerPegConfig:
 
     frame_skip: int = 5
     timestep: float = 0.0025
+    solver: str = "Newton"  # or "CG" (no factorisation)
     solver_iterations: int = 4  # MuJoCo default: 100
     ls_iterations: int = 4  # MuJoCo default: 50
     peg_noise: float = 0.05  # peg x, y ~ U(±peg_noise) around (0.4, 0.8)
@@ -175,6 +176,7 @@ class SawyerPegConfig:
             raise ValueError(f"frame_skip {self.frame_skip} must be ≥ 1")
         if not self.timestep > 0:
             raise ValueError(f"timestep {self.timestep} must be > 0")
+        base.check_solver(self.solver)
         if self.solver_iterations < 1 or self.ls_iterations < 1:
             raise ValueError(
                 f"solver_iterations={self.solver_iterations}, ls_iterations="
@@ -196,7 +198,7 @@ class SawyerPegConfig:
 
 # The reference's contact geometry and solver (slow in MJX): make(name, **REFERENCE_PHYSICS).
 REFERENCE_PHYSICS: dict[str, Any] = dict(
-    contacts="boxes", solver_iterations=100, ls_iterations=50, eulerdamp=True
+    contacts="boxes", solver="Newton", solver_iterations=100, ls_iterations=50, eulerdamp=True
 )
 
 
@@ -263,7 +265,7 @@ def build_mjcf(cfg: SawyerPegConfig) -> str:
     )
     return f"""<mujoco model="sawyer_peg">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{cfg.timestep:.6g}" integrator="Euler" solver="Newton" cone="pyramidal"
+  <option timestep="{cfg.timestep:.6g}" integrator="Euler" solver="{cfg.solver}" cone="pyramidal"
           jacobian="dense" iterations="{cfg.solver_iterations}"
           ls_iterations="{cfg.ls_iterations}">
     <flag eulerdamp="{"enable" if cfg.eulerdamp else "disable"}"/>

@@ -510,6 +510,8 @@ def test_registry_and_overrides():
         envs_mjx.make("PointUMaze", bogus=1)
     with pytest.raises(ValueError, match="integrator"):
         envs_mjx.make("PointUMaze", integrator="rk5")
+    with pytest.raises(ValueError, match="'PGS'"):
+        envs_mjx.make("PointUMaze", solver="PGS")
     env = envs_mjx.make("PointSpiralMaze", horizon=7)
     assert env.horizon == 7 and env.spec.final_goal == (8.0, -8.0)
     for name, t, g in [("PointUMaze", 100, (0, 8)), ("PointNMaze", 100, (8, 16)),
