@@ -113,8 +113,8 @@ class AntUMazeConfig:
             raise ValueError(f"integrator {self.integrator!r} not in {tuple(_INTEGRATORS)}")
         if self.contacts not in _CONTACTS:
             raise ValueError(f"contacts {self.contacts!r} not in {_CONTACTS}")
-        check_solver(self.solver)
-        for name in ("solver_iterations", "ls_iterations", "frame_skip", "horizon"):
+        check_solver(self.solver, self.solver_iterations, self.ls_iterations)
+        for name in ("frame_skip", "horizon"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be ≥ 1")
         if self.max_contact_points == 0 or self.max_contact_points < -1:

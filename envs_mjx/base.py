@@ -59,10 +59,14 @@ class GoalEnvSpec:
 SOLVERS = ("Newton", "CG")
 
 
-def check_solver(solver: str) -> None:
-    """Raise ValueError naming `solver` unless MJX implements it."""
+def check_solver(solver: str, iterations: int, ls_iterations: int) -> None:
+    """The solver options every env config shares: raise ValueError naming the bad value unless
+    MJX implements `solver` and both iteration counts are ≥ 1."""
     if solver not in SOLVERS:
         raise ValueError(f"solver {solver!r} not in {SOLVERS}")
+    if iterations < 1 or ls_iterations < 1:
+        raise ValueError(f"solver_iterations={iterations}, ls_iterations={ls_iterations} "
+                         "must be ≥ 1")
 
 
 def _physics_context():

@@ -111,12 +111,7 @@ class PointMazeConfig:
             raise ValueError(f"integrator {self.integrator!r} not in ('euler', 'rk4')")
         if self.walls not in ("merged", "cells"):
             raise ValueError(f"walls {self.walls!r} not in ('merged', 'cells')")
-        base.check_solver(self.solver)
-        if self.solver_iterations < 1 or self.ls_iterations < 1:
-            raise ValueError(
-                f"solver_iterations={self.solver_iterations}, ls_iterations="
-                f"{self.ls_iterations} must be ≥ 1"
-            )
+        base.check_solver(self.solver, self.solver_iterations, self.ls_iterations)
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"horizon {self.horizon} must be ≥ 1")
 

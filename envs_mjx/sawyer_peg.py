@@ -176,12 +176,7 @@ class SawyerPegConfig:
             raise ValueError(f"frame_skip {self.frame_skip} must be ≥ 1")
         if not self.timestep > 0:
             raise ValueError(f"timestep {self.timestep} must be > 0")
-        base.check_solver(self.solver)
-        if self.solver_iterations < 1 or self.ls_iterations < 1:
-            raise ValueError(
-                f"solver_iterations={self.solver_iterations}, ls_iterations="
-                f"{self.ls_iterations} must be ≥ 1"
-            )
+        base.check_solver(self.solver, self.solver_iterations, self.ls_iterations)
         if not 0 <= self.peg_noise <= 0.1:
             raise ValueError(f"peg_noise {self.peg_noise} must be in [0, 0.1]")
         if self.horizon < 1:

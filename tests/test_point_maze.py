@@ -512,6 +512,9 @@ def test_registry_and_overrides():
         envs_mjx.make("PointUMaze", integrator="rk5")
     with pytest.raises(ValueError, match="'PGS'"):
         envs_mjx.make("PointUMaze", solver="PGS")
+    for name in ("PointUMaze", "AntUMaze", "SawyerPegPush"):  # one shared check
+        with pytest.raises(ValueError, match="ls_iterations=0"):
+            envs_mjx.make(name, ls_iterations=0)
     env = envs_mjx.make("PointSpiralMaze", horizon=7)
     assert env.horizon == 7 and env.spec.final_goal == (8.0, -8.0)
     for name, t, g in [("PointUMaze", 100, (0, 8)), ("PointNMaze", 100, (8, 16)),

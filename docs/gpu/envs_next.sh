@@ -1,8 +1,8 @@
 #!/bin/bash
 # One GPU call (about 3 min) for issue #4's next step: solver settings that already pass the CPU
 # behaviour tests (session 4: Ant 3 / 6 passes tests/test_ant_maze.py but flips more often in
-# native MuJoCo (ant_maze.py docstring), 2 / 4 and 4 / 4 fail the
-# gait test; Sawyer 2 / 2 passes tests/test_sawyer_peg.py) next to the defaults at 32,768 envs,
+# native MuJoCo (ant_maze.py docstring), 2 / 4 and 4 / 4 fail the gait test; Sawyer 2 / 2
+# passes tests/test_sawyer_peg.py) next to the defaults at 32,768 envs,
 # the CG solver for PointUMaze (passes its CPU tests; fails Sawyer's contact-outcome test),
 # and the point-maze table at the new 2 / 4 default. Adopt a setting only where it is faster and
 # its tests pass.
