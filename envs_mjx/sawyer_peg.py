@@ -68,10 +68,12 @@ Every simplification versus the reference:
 - **Observation from qpos.** Positions are read from qpos (exact for slide joints), i.e. after the
   last physics substep; `site_xpos` of an MJX step lags one substep behind. The sites pegHead
   (−0.1, 0, 0), pegGrasp (0.03, 0, 0.01) and the end-effector sites are kept for rendering.
-- **Solver.** Newton, 4 iterations and 4 line-search iterations (native MuJoCo: 3 / 2 already
-  match 100 / 50 to 1e-4 in the scripted episodes; 1 Newton iteration is unstable). Under `vmap`
+- **Solver.** Newton, 2 iterations and 2 line-search iterations (native MuJoCo: 3 / 2 already
+  match 100 / 50 to 1e-4 in the scripted episodes; 1 Newton iteration is unstable; 2 / 2 passes
+  every test of tests/test_sawyer_peg.py, scripted push and pick&place included). Under `vmap`
   MJX's line search is a scan whose `cond` becomes a select, so every line-search iteration is
-  paid every Newton iteration: `ls_iterations` is a direct cost factor. Pyramidal cones, dense
+  paid every Newton iteration: `ls_iterations` is a direct cost factor (one H200, 32,768 envs:
+  4 / 4 2.67M env steps/s, 2 / 2 4.02M). Pyramidal cones, dense
   Jacobian, no contact margin (the reference pads: 0.001); `max_contact_points` = 3 (all there
   are). Joint damping is explicit
   (eulerdamp off, ≈ 30 % faster on CPU; the stiffest term, the hand's damping, has
@@ -158,8 +160,8 @@ class SawyerPegConfig:
     frame_skip: int = 5
     timestep: float = 0.0025
     solver: str = "Newton"  # or "CG" (no factorisation)
-    solver_iterations: int = 4  # MuJoCo default: 100
-    ls_iterations: int = 4  # MuJoCo default: 50
+    solver_iterations: int = 2  # MuJoCo default: 100
+    ls_iterations: int = 2  # MuJoCo default: 50
     peg_noise: float = 0.05  # peg x, y ~ U(±peg_noise) around (0.4, 0.8)
     horizon: int = 200
     success_radius: float = 0.05

@@ -2,8 +2,9 @@
     --grid lr=1e-4,3e-4 L=0.02,0.2 [--out runs/sweep] [any TrainConfig flag]
 
 Every (seed × hyperparameter setting) is a member of one program: the trainer's pieces
-`vmap`ped over a leading member axis that is sharded over all visible devices. A grid over
-structural fields (network sizes, env, num_envs …) runs as a sequence of such programs. Writes
+`vmap`ped (with --members map: `lax.map`ped) over a leading member axis that is sharded over
+all visible devices. A grid over structural fields (network sizes, env, num_envs …) runs as a
+sequence of such programs. Writes
 one run directory per member, `summary.csv`/`summary.md` (final success, steps to 0.9,
 wall-clock, failed members) and `curves.png` (mean ± std over seeds per setting).
 """
@@ -14,6 +15,7 @@ import dataclasses
 import json
 import os
 import time
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -36,10 +38,13 @@ class Args(TrainArgs):
     seeds: int = 4
     grid: tuple[str, ...] = ()
     out: str | None = None  # sweep directory (continue one with --resume DIR)
+    members: Literal["vmap", "map"] = "vmap"
+    """How the program loops over members: "vmap" (fast) or "map" (each member bit for bit
+    its seed alone on CPU, with XLA_FLAGS=--xla_cpu_max_isa=AVX; see trainer.over_members)."""
 
 
 def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
-                resume: bool = False, progress: bool = True,
+                resume: bool = False, progress: bool = True, members: str = "vmap",
                 time_limit_s: float | None = None) -> list[dict]:
     """One program: all members of `settings × seeds`; returns one summary row per member.
     time_limit_s: stop after this much wall-clock (checkpoint, final eval, summary rows) so a
@@ -47,7 +52,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     program = Program(config)
     mems = sw.members(seeds, settings, jax.device_count(), first_seed=config.seed)
     sharding = sw.member_sharding(len(mems))
-    runner = Runner(program, batched=True, sharding=sharding)
+    runner = Runner(program, batched=True, sharding=sharding, members=members)
     hp = sw.stack_hparams(program.default_hparams(), mems)
     keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
     one_hp = jax.tree.map(lambda x: x[0], hp)
@@ -152,7 +157,7 @@ def aggregate(out: str, rows: list[dict]) -> None:
         stack = np.stack([c[:n] for c in curves])
         x, mean, std = stack[0, :, 0], stack[:, :, 1].mean(0), stack[:, :, 1].std(0)
         ax.plot(x, mean, label=f"{setting} (n={len(curves)})")
-        ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+        ax.fill_between(x, np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1), alpha=0.2)
     ax.set(xlabel="env steps", ylabel="eval success rate", ylim=(-0.05, 1.05))
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
@@ -177,7 +182,8 @@ def main() -> None:
         print(f"program {i}: {overrides or 'base config'} × {len(settings)} settings × "
               f"{args.seeds} seeds on {jax.device_count()} device(s) → {sub}")
         prog_rows = run_program(config, settings, args.seeds, sub,
-                                resume=args.resume is not None, time_limit_s=args.time_limit_s)
+                                resume=args.resume is not None, time_limit_s=args.time_limit_s,
+                                members=args.members)
         for r in prog_rows:
             r["setting"] = "-".join(filter(None, [
                 "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))

@@ -127,7 +127,7 @@ class TrainConfig:
     # so positive values are fitting errors; unclipped, a 120k-step CPU run had 30% positive
     # rewards (up to +12) and its critic diverged (Q mean +93). None: no clip.
     reward_max: float | None = 0.0
-    cnml_hidden: tuple[int, ...] = (2048, 2048)
+    cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
     cnml_every: int = 3000  # env steps between meta-NML epochs
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
     cnml_first_epochs: int = 3

@@ -26,7 +26,8 @@ import envs_mjx
 from outpace_jax import cnml, curriculum, potential, replay, sac
 from outpace_jax.config import HParams, TrainConfig, default_hparams, resolve
 
-__all__ = ["Program", "Runner", "Schedule", "TrainState", "schedule"]
+__all__ = ["MEMBER_LOOPS", "Program", "Runner", "Schedule", "TrainState", "over_members",
+           "schedule"]
 
 
 @struct.dataclass
@@ -431,18 +432,51 @@ def _round(state, plan: Schedule, propose, collect, sac_updates, potential_block
     return state, metrics
 
 
+MEMBER_LOOPS = ("vmap", "map")
+
+
+def over_members(f: Callable, how: str = "vmap",
+                 sharding: jax.sharding.NamedSharding | None = None) -> Callable:
+    """f over a leading member axis of every argument and result.
+
+    "vmap": one batched program (fast on an accelerator; a member equals its seed alone to
+    float32 rounding, since XLA orders batched reductions differently). "map": `lax.map`, the
+    members one after another inside the program, each through the unbatched computation — on
+    CPU a member then equals its seed alone bit for bit, provided LLVM emits no fused
+    multiply-adds, whose contraction depends on the surrounding fusion
+    (`XLA_FLAGS=--xla_cpu_max_isa=AVX`; measured: every leaf equal over 3 rounds with it,
+    last-bit differences in SAC's Adam moments without). With a sharding, "map" runs under
+    `shard_map`, each device looping over its own members, so sharding changes no bit either."""
+    if how not in MEMBER_LOOPS:
+        raise ValueError(f"member loop {how!r} not in {MEMBER_LOOPS}")
+    if how == "vmap":
+        return jax.vmap(f)
+
+    def mapped(*args):
+        return jax.lax.map(lambda xs: f(*xs), args)
+
+    if sharding is None:
+        return mapped
+    # check_vma off: the pieces' own scans start from constants (zeros carries) that the
+    # checker would want marked device-varying; every value here is per member anyway.
+    return jax.shard_map(mapped, mesh=sharding.mesh, in_specs=sharding.spec,
+                         out_specs=sharding.spec, check_vma=False)
+
+
 class Runner:
-    """The jit boundary: each piece of `Program` jitted once (and `vmap`ped over a leading sweep
-    axis when `batched`), called in `train_round` order. Counts in a `Schedule` are static, so
-    a run compiles one program per piece, whatever the schedule."""
+    """The jit boundary: each piece of `Program` jitted once (and mapped over a leading sweep
+    axis when `batched`, see `over_members`), called in `train_round` order. Counts in a
+    `Schedule` are static, so a run compiles one program per piece, whatever the schedule."""
 
     def __init__(self, program: Program, batched: bool = False,
-                 sharding: jax.sharding.Sharding | None = None):
+                 sharding: jax.sharding.NamedSharding | None = None, members: str = "vmap"):
         """sharding: where `init` puts every leaf of a batched state (e.g. the member axis
         split over devices). Without it XLA replicates the leaves that do not depend on the
-        inputs — the replay buffers, most parameters — on every device."""
+        inputs — the replay buffers, most parameters — on every device.
+        members: how a batched runner loops over members, "vmap" | "map" (`over_members`)."""
         self.program = program
-        wrap = jax.vmap if batched else (lambda f: f)
+        wrap = (functools.partial(over_members, how=members, sharding=sharding) if batched
+                else (lambda f: f))
         p = program
         self._propose = jax.jit(wrap(p.propose), donate_argnums=0)
         self._collect = {

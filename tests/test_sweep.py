@@ -1,6 +1,7 @@
 """Sweeps: grid parsing, member padding, memory guard, the sharded program equal to the
-unsharded one to float32 rounding (not bit for bit: see the sharded test), and a member equal
-to its seed run alone."""
+unsharded one to float32 rounding (not bit for bit under vmap: see the sharded test), and a
+member equal to its seed run alone. Bit for bit (members="map", no FMA):
+tests/test_sweep_bitwise.py."""
 
 
 import jax

@@ -1,11 +1,15 @@
 #!/bin/bash
-# One GPU call (about 570 s): first where a round's time goes for 1 and 16 seeds (the #8 bar),
-# then the paper's headline on one card — PointUMaze, PointNMaze and PointSpiralMaze, 5 seeds
-# each, one vmapped program per maze, the three programs side by side (30% of the card's memory
-# each), time-boxed to what is left of END seconds. The device tool returns at most 8 files, so
-# the sweeps' metrics are re-packed into $OUT/sw.tgz every 20 s.
+# One GPU call (about END = 570 s): first (TRAINER=1) where a round's time goes for 1 and 16
+# seeds (the #8 bar), then the paper's headline on one card — the mazes in ENVS (default all
+# three), 5 seeds each, one vmapped program per maze, the programs side by side (an equal share
+# of 90% of the card's memory each), time-boxed to what is left of END seconds. The device tool
+# returns at most 8 files, so the sweeps' metrics are re-packed into $OUT/sw.tgz every 20 s.
+# A buffer of 1M transitions holds a whole 1M-step run, so it changes nothing against the
+# preset's 3M but saves memory and checkpoint time.
 source .whl/install.sh
 END=${END:-570}
+ENVS=${ENVS:-"PointUMaze PointNMaze PointSpiralMaze"}
+FRAC=$(python3 -c "print(round(0.9 / len('$ENVS'.split()), 2))")
 PRESET="--preset official --utd 0.5"
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
 if [ "${TRAINER:-1}" = 1 ]; then
@@ -14,20 +18,20 @@ if [ "${TRAINER:-1}" = 1 ]; then
 fi
 LIMIT=$((END - SECONDS - 80))
 echo "sweep time limit ${LIMIT} s"
-COMMON="--seeds 5 $PRESET --total-env-steps 1000000 --cnml-outer-points 255 \
+COMMON="--seeds 5 $PRESET --total-env-steps 1000000 --buffer-capacity 1000000 --cnml-outer-points 255 \
   --checkpoint-every 100000000 --time-limit-s $LIMIT"
 sync_out() {
   (cd /tmp/sw 2>/dev/null && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
     -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
 mkdir -p /tmp/sw
-for env in PointUMaze PointNMaze PointSpiralMaze; do
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $((LIMIT + 70)) python -m experiments.sweep --env $env \
+for env in $ENVS; do
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 70)) python -m experiments.sweep --env $env \
     $COMMON --out /tmp/sw/$env > "$OUT/$env.log" 2>&1 &
 done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
 wait
 sync_out
-for env in PointUMaze PointNMaze PointSpiralMaze; do
+for env in $ENVS; do
   echo "== $env"; tr '\r' '\n' < "$OUT/$env.log" | grep -v "warp" | tail -n 12
 done

@@ -1,0 +1,88 @@
+"""Bit-for-bit sweeps on CPU (issue #8): with `members="map"` and no fused multiply-adds, a
+member is its seed run alone in every bit, and sharding the members over 4 devices changes no
+bit. XLA flags are read once per process, so the check runs in a child process with
+`--xla_cpu_max_isa=AVX` (no FMA) and 4 host devices; `python tests/test_sweep_bitwise.py`
+runs it directly."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+FLAGS = "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4"
+ROUNDS = 3  # round 0: collect, f_φ, eval; 1: + propose, SAC, meta-NML; 2: + SAC, eval
+
+
+def differing(a, b, index=None) -> list[str]:
+    """Paths of the leaves of pytree `a` (its member `index`, if given) that differ from `b`."""
+    import jax
+    import numpy as np
+
+    out = []
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b),
+                            strict=True):
+        x = np.asarray(x) if index is None else np.asarray(x)[index]
+        if not np.array_equal(x, np.asarray(y)):
+            out.append(jax.tree_util.keystr(path))
+    return out
+
+
+def check() -> None:
+    import jax
+    import jax.numpy as jnp
+
+    jax.config.update("jax_numpy_rank_promotion", "raise")
+    from outpace_jax import sweep as sw
+    from outpace_jax.trainer import Program, Runner, schedule
+    from tests.test_trainer import TINY
+
+    assert jax.device_count() == 4, jax.devices()
+    program = Program(TINY)
+    mems = sw.members(2, [{"sac_lr": 1e-4}, {"sac_lr": 3e-4}], n_devices=4)
+    hp = sw.stack_hparams(program.default_hparams(), mems)
+    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    sharding = sw.member_sharding(len(mems))
+    mapped = Runner(program, batched=True, members="map")
+    sharded = Runner(program, batched=True, members="map", sharding=sharding)
+    alone = Runner(program)
+    i = 3
+    a = mapped.init(keys, hp)
+    s = sharded.init(*jax.device_put((keys, hp), sharding))
+    solo = alone.init(keys[i], jax.tree.map(lambda x: x[i], hp))
+    for r in range(ROUNDS):
+        a, ma = mapped.train_round(a, schedule(TINY, r))
+        s, ms = sharded.train_round(s, schedule(TINY, r))
+        solo, m_solo = alone.train_round(solo, schedule(TINY, r))
+        assert not (bad := differing(a, solo, i)), f"round {r}: member ≠ alone in {bad}"
+        assert not (bad := differing(ma, m_solo, i)), f"round {r}: metrics {bad}"
+        for leaf in jax.tree.leaves(s):
+            assert leaf.sharding.is_equivalent_to(sharding, leaf.ndim), leaf.sharding
+        assert not (bad := differing(s, a)), f"round {r}: sharded ≠ unsharded in {bad}"
+        assert not (bad := differing(ms, ma)), f"round {r}: sharded metrics {bad}"
+    print(f"bit for bit over {ROUNDS} rounds: member {i} = alone, sharded = unsharded")
+
+
+@pytest.mark.slow
+def test_member_and_sharding_bit_for_bit():
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "XLA_FLAGS": FLAGS, "PYTHONPATH": root}
+    proc = subprocess.run([sys.executable, os.path.abspath(__file__)], env=env, cwd=root,
+                          capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "bit for bit" in proc.stdout
+
+
+def test_member_loop_checked():
+    from outpace_jax.trainer import over_members
+
+    with pytest.raises(ValueError, match="'scan'"):
+        over_members(lambda x: x, how="scan")
+
+
+if __name__ == "__main__":
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "build", "jax_cache"))
+    check()
