@@ -338,12 +338,19 @@ class Program:
             k1, k2 = jax.random.split(key)
             batches = jax.vmap(lambda k: batch(st, k))(jax.random.split(k1, period))
             new_sac, m = sac.update_block(st.sac, batches, k2)
+            # The rewards' range tells a critic that diverges on its own (|Q| ≫ max|r| / (1 − γ))
+            # from one fed positive rewards (the shaped rewards are ≤ 0 but for f's fitting
+            # errors); session 5's Spiral critics grew to Q ≈ +1e8.
+            m = {**m, "reward_mean": jnp.mean(batches.reward),
+                 "reward_max": jnp.max(batches.reward)}
             return st.replace(sac=new_sac), m
 
         rng, key = jax.random.split(state.rng)
         steps = -(-n // period)
         state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, steps))
-        return state, {f"sac/{k}": jnp.mean(v) for k, v in metrics.items()}
+        out = {f"sac/{k}": jnp.mean(v) for k, v in metrics.items()}
+        out["sac/reward_max"] = jnp.max(metrics["reward_max"])
+        return state, out
 
     def potential_block(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
         cfg = self.config
