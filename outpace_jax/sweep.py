@@ -1,5 +1,12 @@
 """Sweeps as one program: members (seed × hyperparameter setting) stacked on a leading axis,
-every piece of the trainer `vmap`ped over it, and that axis sharded over the visible devices.
+every piece of the trainer `vmap`ped (or `lax.map`ped: `trainer.over_members`) over it, and
+that axis sharded over the visible devices.
+
+Memory: every member owns its replay buffers (main, post-success, B_f), so a sweep's state
+grows linearly with members: `state_bytes` of one member × members / devices on each device,
+checked by `check_memory` before anything is allocated. Official preset, per member
+(`state_bytes`): PointUMaze 0.22 GiB at the 3M-transition main buffer (0.13 GiB at 1M),
+AntUMaze 0.58 GiB (0.28), SawyerPegPush 0.28 GiB (0.15).
 
 What may vary inside one program: the fields of `HParams` (numeric pytree leaves) and the seed.
 Everything else (network sizes, env, horizons, buffer sizes, schedule) changes the program's
