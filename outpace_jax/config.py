@@ -8,6 +8,7 @@ where the reference code differs (SPEC lists them) to the code's choice.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 import jax.numpy as jnp
@@ -87,6 +88,7 @@ class HParams:
     L: jnp.ndarray  # cost weight of the temporal-distance term
     guidance_c: jnp.ndarray
     goal_noise: jnp.ndarray
+    reward_max: jnp.ndarray  # upper clip of the shaped reward (inf: none), any reward form
 
 
 SWEEPABLE = tuple(f.name for f in dataclasses.fields(HParams))
@@ -125,7 +127,9 @@ class TrainConfig:
     reward_form: Literal["paper", "official", "scaled"] | None = None
     # Upper clip of the paper-form (and "scaled") reward f(s′,g) − f(g,g). f should peak at g,
     # so positive values are fitting errors; unclipped, a 120k-step CPU run had 30% positive
-    # rewards (up to +12) and its critic diverged (Q mean +93). None: no clip.
+    # rewards (up to +12) and its critic diverged (Q mean +93). None: no clip. The "official"
+    # reward is not clipped by default (as in the reference); a sweep's `--grid reward_max=…`
+    # sets the hyperparameter of the same name, which clips any form.
     reward_max: float | None = 0.0
     cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
     cnml_every: int = 3000  # env steps between meta-NML epochs
@@ -216,6 +220,8 @@ def default_hparams(config: TrainConfig) -> HParams:
         f_lr=1e-4, lam=c.lam, lipschitz_bound=0.1 if off else 1.0,
         f_target_noise=c.f_target_noise, cnml_lr=1e-3, L=c.L, guidance_c=4.0,
         goal_noise=c.goal_noise,
+        reward_max=(math.inf if config.reward_form == "official" or config.reward_max is None
+                    else config.reward_max),
     )
     return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
 

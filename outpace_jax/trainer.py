@@ -313,9 +313,7 @@ class Program:
             return s.success.astype(jnp.float32) - 1.0
         r = potential.reward(state.potential, self.scale_goal(s.next_ag),
                              self.scale_goal(s.goal))
-        if self.config.reward_form != "official" and self.config.reward_max is not None:
-            r = jnp.minimum(r, self.config.reward_max)
-        return r
+        return jnp.minimum(r, state.hp.reward_max)
 
     def sac_updates(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
         """n SAC updates (rounded up to the actor/target period), each on a fresh mixed

@@ -5,10 +5,11 @@
 # of 90% of the card's memory each), time-boxed to what is left of END seconds. The device tool
 # returns at most 8 files, so the sweeps' metrics are re-packed into $OUT/sw.tgz every 20 s.
 # A buffer of 1M transitions holds a whole 1M-step run, so it changes nothing against the
-# preset's 3M but saves memory and checkpoint time. EXTRA is passed on to every sweep, e.g.
-# EXTRA="--grid eps=1e-8,1e-2" for session 5's open Spiral question (its critics diverged at
-# the reference's SAC Adam ε 1e-8; U and N, at ε 1e-2, stayed stable but for one N seed):
-#   ENVS=PointSpiralMaze TRAINER=0 EXTRA="--grid eps=1e-8,1e-2" bash docs/gpu/headline_sweeps.sh
+# preset's 3M but saves memory and checkpoint time. SEEDS (default 5) seeds per setting; EXTRA
+# is passed on to every sweep, e.g. for session 5's open Spiral question (its critics diverged
+# at the reference's SAC Adam ε 1e-8, with positive reward maxima; see docs/RESULTS.md):
+#   ENVS=PointSpiralMaze TRAINER=0 SEEDS=3 EXTRA="--grid eps=1e-8,1e-2 reward_max=inf,0" \
+#     bash docs/gpu/headline_sweeps.sh
 source .whl/install.sh
 END=${END:-570}
 ENVS=${ENVS:-"PointUMaze PointNMaze PointSpiralMaze"}
@@ -21,7 +22,7 @@ if [ "${TRAINER:-1}" = 1 ]; then
 fi
 LIMIT=$((END - SECONDS - 80))
 echo "sweep time limit ${LIMIT} s"
-COMMON="--seeds 5 $PRESET --total-env-steps 1000000 --buffer-capacity 1000000 --cnml-outer-points 255 \
+COMMON="--seeds ${SEEDS:-5} $PRESET --total-env-steps 1000000 --buffer-capacity 1000000 --cnml-outer-points 255 \
   --checkpoint-every 100000000 --time-limit-s $LIMIT ${EXTRA:-}"
 sync_out() {
   (cd /tmp/sw 2>/dev/null && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
