@@ -125,12 +125,12 @@ class TrainConfig:
     f_batch: int = 512
     reward: Literal["potential", "sparse"] = "potential"
     reward_form: Literal["paper", "official", "scaled"] | None = None
-    # Upper clip of the paper-form (and "scaled") reward f(s′,g) − f(g,g). f should peak at g,
-    # so positive values are fitting errors; unclipped, a 120k-step CPU run had 30% positive
-    # rewards (up to +12) and its critic diverged (Q mean +93). None: no clip. The "official"
-    # reward is not clipped by default (as in the reference); a sweep's `--grid reward_max=…`
-    # sets the hyperparameter of the same name, which clips any form.
-    reward_max: float | None = 0.0
+    # Upper clip of the shaped reward, any form (inf: no clip; also the hyperparameter of the
+    # same name, so a sweep can grid it). None: the form's default — 0.0 for the paper and
+    # "scaled" forms, whose f(s′,g) − f(g,g) should peak at g, so positive values are fitting
+    # errors (unclipped, a 120k-step CPU run had 30% positive rewards, up to +12, and its
+    # critic diverged, Q mean +93); inf for the "official" form, unclipped in the reference.
+    reward_max: float | None = None
     cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
     cnml_every: int = 3000  # env steps between meta-NML epochs
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
@@ -208,7 +208,11 @@ def resolve(config: TrainConfig) -> TrainConfig:
         outcome_noise_law="normal" if off else "uniform",
     )
     fill = {k: v for k, v in fill.items() if getattr(config, k) is None}
-    return dataclasses.replace(config, **fill)
+    config = dataclasses.replace(config, **fill)
+    if config.reward_max is None:
+        config = dataclasses.replace(
+            config, reward_max=math.inf if config.reward_form == "official" else 0.0)
+    return config
 
 
 def default_hparams(config: TrainConfig) -> HParams:
@@ -220,8 +224,7 @@ def default_hparams(config: TrainConfig) -> HParams:
         f_lr=1e-4, lam=c.lam, lipschitz_bound=0.1 if off else 1.0,
         f_target_noise=c.f_target_noise, cnml_lr=1e-3, L=c.L, guidance_c=4.0,
         goal_noise=c.goal_noise,
-        reward_max=(math.inf if config.reward_form == "official" or config.reward_max is None
-                    else config.reward_max),
+        reward_max=config.reward_max,
     )
     return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
 

@@ -336,9 +336,9 @@ class Program:
             k1, k2 = jax.random.split(key)
             batches = jax.vmap(lambda k: batch(st, k))(jax.random.split(k1, period))
             new_sac, m = sac.update_block(st.sac, batches, k2)
-            # The rewards' range tells a critic that diverges on its own (|Q| ≫ max|r| / (1 − γ))
-            # from one fed positive rewards (the shaped rewards are ≤ 0 but for f's fitting
-            # errors); session 5's Spiral critics grew to Q ≈ +1e8.
+            # The rewards' range tells a critic that diverges on its own (|Q| ≫ max r / (1 − γ))
+            # from one fed positive rewards (f's fitting errors, or official-form statistics
+            # gone stale since the last f_φ block); session 5's Spiral critics grew to +1e8.
             m = {**m, "reward_mean": jnp.mean(batches.reward),
                  "reward_max": jnp.max(batches.reward)}
             return st.replace(sac=new_sac), m
