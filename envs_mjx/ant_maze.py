@@ -51,6 +51,17 @@ physics: RK4, dt 0.01 × 5, every geom colliding, every contact slot, MuJoCo's d
     the ant in 25% of 100-step gait episodes); damping integrated implicitly (MuJoCo's `eulerdamp`
     default; `eulerdamp=False` skips one 14×14 factorisation per physics step).
 
+Implementation (`impl`): "jax" (MJX-JAX, the default) or "warp" (MuJoCo Warp through MJX, the
+optional `warp` extra: warp-lang 1.18.0; CUDA GPUs, and CPUs through Warp's LLVM backend). Warp
+keeps every active contact in one pool shared by the batch (`naconmax`, ≥ 8 per env; it ignores
+`max_contact_points`) and `njmax` constraint rows per env, and stops each env's solver at
+convergence. Preset "warp" runs the fast options on Warp with the reference's 100 / 50 solver
+iterations: with 4 / 8 (not converged, and Warp and JAX differ in what they do then) its gait
+drifted from the reference (64 episodes, CPU: mean displacement after 300 steps (−0.31, 0.35)
+vs native (0.24, −0.02), ≈ 3 standard errors; 100 / 50: (−0.05, 0.23), MJX-JAX 4 / 8:
+(−0.06, 0.15)). Warp data has leaves without an env axis (the contact pool), so batches are
+merged with `base.select`, never a plain `jax.tree.map(jnp.where, …)`.
+
 Non-finite physics: if any of qpos/qvel becomes non-finite after a step, that env is reset to a
 fresh random start inside `step` (its goal and step counter kept), and `metrics["nan_physics"]`
 counts it, so rollouts never carry NaN. Starts draw their noise from `info["rng"]`, a per-env key
@@ -70,7 +81,7 @@ import jax.numpy as jnp
 import mujoco
 from mujoco import mjx
 
-from envs_mjx.base import GoalEnv, GoalEnvSpec, State, check_solver, register
+from envs_mjx.base import GoalEnv, GoalEnvSpec, State, check_solver, register, select
 from envs_mjx.maze_layout import U_MAZE, MazeLayout
 
 __all__ = [
@@ -90,6 +101,7 @@ TORSO_RADIUS = 0.25
 
 _INTEGRATORS = {"euler": "Euler", "rk4": "RK4", "implicitfast": "implicitfast"}
 _CONTACTS = ("fast", "all")
+_IMPLS = ("jax", "warp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,6 +119,9 @@ class AntUMazeConfig:
     frame_skip: int = 8
     reset_noise: float = 0.1
     horizon: int = 300
+    impl: str = "jax"  # MJX implementation: "jax" (MJX-JAX) or "warp" (MuJoCo Warp, CUDA/CPU)
+    naconmax: int = 262_144  # warp: contact pool shared by all envs of a batch (≥ 8 × envs)
+    njmax: int = 64  # warp: constraint rows per env (8 joint limits + 4 per contact)
 
     def __post_init__(self):
         if self.integrator not in _INTEGRATORS:
@@ -123,6 +138,10 @@ class AntUMazeConfig:
             raise ValueError(f"timestep={self.timestep} must be > 0")
         if self.reset_noise < 0:
             raise ValueError(f"reset_noise={self.reset_noise} must be ≥ 0")
+        if self.impl not in _IMPLS:
+            raise ValueError(f"impl {self.impl!r} not in {_IMPLS}")
+        if self.naconmax < 1 or self.njmax < 1:
+            raise ValueError(f"naconmax={self.naconmax}, njmax={self.njmax} must be ≥ 1")
 
 
 # (leg name, hip offset direction (sx, sy), ankle range in degrees); gym's ant.
@@ -222,10 +241,11 @@ class AntUMaze(GoalEnv):
     def __init__(self, config: AntUMazeConfig = AntUMazeConfig()):
         self.config = config
         self.mj_model = mujoco.MjModel.from_xml_string(ant_maze_xml(config))
-        self.sys = mjx.put_model(self.mj_model)
+        self.sys = mjx.put_model(self.mj_model, impl=config.impl)
         mj_data = mujoco.MjData(self.mj_model)
         mujoco.mj_forward(self.mj_model, mj_data)
-        self._data0 = mjx.put_data(self.mj_model, mj_data)
+        pool = dict(naconmax=config.naconmax, njmax=config.njmax) if config.impl == "warp" else {}
+        self._data0 = mjx.put_data(self.mj_model, mj_data, impl=config.impl, **pool)
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
         self.spec = GoalEnvSpec(
             name="AntUMaze",
@@ -301,7 +321,7 @@ class AntUMaze(GoalEnv):
             reward=fresh_success - 1.0,
             info={**new.info, "achieved_goal": fresh_ag, "success": fresh_success},
         )
-        out = jax.tree.map(lambda f, n: jnp.where(bad, f, n), fresh, new)
+        out = select(bad, fresh, new)
         return out.replace(
             metrics={
                 **new.metrics,
@@ -322,12 +342,17 @@ OFFICIAL = dict(
     timestep=0.01,
     frame_skip=5,
 )
-PRESETS = {"mjx": {}, "official": OFFICIAL}
+# MuJoCo Warp (`impl="warp"`, optional dependency warp-lang): every active contact (no fixed
+# slots) and the reference's 100 / 50 solver iterations, which Warp stops per env at
+# convergence; with 4 / 8 its gait drifts from the reference's (module docstring).
+WARP = dict(impl="warp", solver_iterations=100, ls_iterations=50)
+PRESETS = {"mjx": {}, "official": OFFICIAL, "warp": WARP}
 
 
 def make(preset: str = "mjx", **overrides: Any) -> AntUMaze:
     """`AntUMaze` with `AntUMazeConfig(**PRESETS[preset], **overrides)`: preset "mjx" (default,
-    the fast options above) or "official" (the reference physics); unknown keys raise ValueError."""
+    the fast options above), "official" (the reference physics) or "warp" (the fast options on
+    MuJoCo Warp); unknown keys raise ValueError."""
     if preset not in PRESETS:
         raise ValueError(f"AntUMaze: unknown preset {preset!r}; known: {sorted(PRESETS)}")
     known = {f.name for f in dataclasses.fields(AntUMazeConfig)}

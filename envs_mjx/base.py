@@ -20,9 +20,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
+from mujoco import mjx
 
 __all__ = ["GoalEnv", "GoalEnvSpec", "State", "register", "make", "names", "auto_reset",
-           "SOLVERS", "check_solver"]
+           "select", "SOLVERS", "check_solver"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,13 +231,35 @@ def auto_reset(
     if goals.shape != (n, env.goal_size):
         raise ValueError(f"goals shape {goals.shape} != ({n}, {env.goal_size})")
     fresh = jax.vmap(env.reset_with_goal)(jax.random.split(rng, n), goals)
-    done = state.done > 0
+    return select(state.done > 0, fresh, state)
 
-    def pick(new, old):
-        mask = done.reshape((n,) + (1,) * (old.ndim - 1))
-        return jnp.where(mask, new, old)
 
-    return jax.tree.map(pick, fresh, state)
+def select(mask: jax.Array, new: Any, old: Any) -> Any:
+    """`new` where `mask` is set, else `old`, leaf by leaf over two pytrees of the same structure
+    (States, `mjx.Data`); `mask` is the leaves' leading shape ([E] for a batch, [] per env
+    inside `vmap`). MJX-Warp data keeps one contact pool shared by all envs (leaves without an
+    env axis; MJX's own `Data.where` leaves them alone too), so those come from `old`."""
+
+    def pick(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (b.ndim - mask.ndim)), a, b)
+
+    def leaf(a, b):
+        if not _is_warp_data(b):
+            return pick(a, b)
+        from mujoco.mjx._src.types import tree_path_to_attr_str  # noqa: PLC0415
+        from mujoco.mjx.warp.types import _BATCH_DIM  # noqa: PLC0415
+
+        per_env = _BATCH_DIM["Data"]
+        return jax.tree_util.tree_map_with_path(
+            lambda p, x, y: pick(x, y) if per_env.get(tree_path_to_attr_str(p), True) else y,
+            a, b,
+        )
+
+    return jax.tree.map(leaf, new, old, is_leaf=_is_warp_data)
+
+
+def _is_warp_data(x: Any) -> bool:
+    return isinstance(x, mjx.Data) and x.impl == mjx.Impl.WARP
 
 
 # ---- registry -------------------------------------------------------------------------------

@@ -45,6 +45,10 @@ def reset_fn(env):
 
 @pytest.fixture(scope="module")
 def rollout(env):
+    return make_rollout(env)
+
+
+def make_rollout(env):
     """rollout(state [E], actions [T, E, 8]) -> traj dict of [T, E, ...] arrays."""
 
     @jax.jit
@@ -223,13 +227,9 @@ def test_gait_moves_torso(gait_traj):
     assert np.all(np.isfinite(traj["obs"]))
 
 
-def test_gait_matches_native_reference(gait_traj):
-    """Task-level faithfulness of the fast physics (Euler at dt 0.00625 × 8, filtered contacts,
-    4 Newton iterations, 8 contact slots) to the reference (RK4 at 0.01 × 5, all contacts, default
-    solver): same walking direction and distance after 100 and 300 steps, and flips stay rare
-    (native, 128 episodes of 300 steps: RK4 0.8%, this Euler 3.1%). Euler at the reference's
-    0.01 flips the ant in ≈ 10% of 100-step gait episodes, hence the smaller timestep."""
-    _, traj = gait_traj
+def assert_matches_native_gait(traj):
+    """The gait's displacement after 100 and 300 steps agrees with native MuJoCo running the
+    reference physics, and flips stay rare."""
     ref = native_reference(range(1000, 1000 + N_REF))
     mjx_final = traj["qpos"][-1, :, :2]
     mjx_100 = traj["qpos"][99, :, :2]
@@ -242,6 +242,15 @@ def test_gait_matches_native_reference(gait_traj):
         assert abs(rl.mean() - ol.mean()) < 3 * se_l + 0.1, (rl.mean(), ol.mean())
     assert np.sum(ref["final"][:, 3] < 0) <= 2
     assert np.sum(traj["up"][-1] < 0) <= 2
+
+
+def test_gait_matches_native_reference(gait_traj):
+    """Task-level faithfulness of the fast physics (Euler at dt 0.00625 × 8, filtered contacts,
+    4 Newton iterations, 8 contact slots) to the reference (RK4 at 0.01 × 5, all contacts, default
+    solver): same walking direction and distance after 100 and 300 steps, and flips stay rare
+    (native, 128 episodes of 300 steps: RK4 0.8%, this Euler 3.1%). Euler at the reference's
+    0.01 flips the ant in ≈ 10% of 100-step gait episodes, hence the smaller timestep."""
+    assert_matches_native_gait(gait_traj[1])
 
 
 def test_determinism(env, reset_fn, rollout, gait_traj):
@@ -309,3 +318,42 @@ def test_auto_reset_keeps_structure(env, reset_fn):
     np.testing.assert_array_equal(np.asarray(out.info["goal"])[~odd], 0.0)
     np.testing.assert_array_equal(np.asarray(out.metrics["nan_physics"]), (~odd).astype(float))
     assert out.info["rng"].dtype == jnp.uint32 and out.info["rng"].shape == (E, 2)
+
+
+@pytest.mark.slow
+def test_warp_impl_matches_jax(env, reset_fn, gait_traj):
+    """Preset "warp" (MuJoCo Warp through MJX; here its CPU backend) is the same env: from the
+    same starts it follows the MJX-JAX trajectory until the feet touch (then the contact sets
+    differ: Warp keeps each active contact, JAX its 8 fixed slots; chaos after), the gait matches
+    the native reference over 300 steps, a NaN start is reset, and base.auto_reset picks per
+    env while the contact pool shared by all envs stays whole."""
+    pytest.importorskip("warp")
+    warp_env = envs_mjx.make("AntUMaze", preset="warp", naconmax=16 * E)
+    goals = jnp.tile(warp_env.final_goal[None, :], (E, 1))
+    state = jax.jit(jax.vmap(warp_env.reset_with_goal))(_keys(0), goals)
+    np.testing.assert_array_equal(state.obs, gait_traj[0].obs)
+    ps = state.pipeline_state
+    nan_start = state.replace(
+        pipeline_state=ps.replace(qpos=ps.qpos.at[0].set(jnp.nan), qvel=ps.qvel.at[0].set(jnp.nan))
+    )
+    acts = jnp.tile(jnp.asarray(gait())[:, None, :], (1, E, 1))
+    run = make_rollout(warp_env)
+    traj = run(state, acts)
+    # the ants fall onto their feet during the first 3 env steps: same model, same numbers
+    np.testing.assert_allclose(traj["qpos"][:3], gait_traj[1]["qpos"][:3], atol=1e-4)
+    assert np.all(np.isfinite(traj["obs"]))
+    assert_matches_native_gait(traj)
+
+    nan_traj = run(nan_start, acts[:3])
+    np.testing.assert_array_equal(nan_traj["nan_physics"][-1], [1.0] + [0.0] * (E - 1))
+    assert np.all(np.isfinite(nan_traj["qpos"]))
+
+    moved = jax.jit(jax.vmap(warp_env.step))(state, acts[0])
+    moved = moved.replace(done=jnp.arange(E, dtype=jnp.float32) % 2)
+    out = envs_mjx.auto_reset(warp_env, moved, jax.random.key(5), jnp.zeros((E, 2)))
+    odd = np.arange(E) % 2 == 1
+    np.testing.assert_array_equal(out.obs[~odd], moved.obs[~odd])
+    np.testing.assert_array_equal(out.info["goal"][odd], 0.0)
+    assert not np.allclose(out.obs[odd], moved.obs[odd])
+    shared = out.pipeline_state._impl.contact__pos
+    np.testing.assert_array_equal(shared, moved.pipeline_state._impl.contact__pos)

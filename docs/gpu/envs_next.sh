@@ -7,7 +7,7 @@
 # (native flip rates 3.9% / 1.6% vs 3.1% / 0.8% at 8), alone and with 3 / 6 iterations. Failed
 # there, so not measured: 4 contact slots (gait median 0.96 < 1.0), the CG solver (6 of 16 ants
 # flip), 2 / 4 and 4 / 4 iterations (session 4). Adopt a setting only where it is faster.
-source .whl/install.sh
+[ -f .whl/install.sh ] && source .whl/install.sh  # else the caller set PYTHONPATH
 (
 nvidia-smi --query-gpu=name,memory.total --format=csv
 python -m experiments.bench_envs --envs AntUMaze,SawyerPegPush,SawyerPegPickPlace --batch 4096,32768 --steps 50 --csv /tmp/e0.csv
