@@ -13,6 +13,7 @@ sanitising, the [obs, achieved_goal, goal] policy observation) lives here, once.
 from __future__ import annotations
 
 import abc
+import ast
 import dataclasses
 from collections.abc import Callable
 from typing import Any
@@ -23,7 +24,7 @@ from brax.envs.base import Env, State
 from mujoco import mjx
 
 __all__ = ["GoalEnv", "GoalEnvSpec", "State", "register", "make", "names", "auto_reset",
-           "select", "SOLVERS", "check_solver"]
+           "select", "parse_options", "SOLVERS", "check_solver"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,6 +292,22 @@ def config_factory(name: str, env_cls: type, config_cls: type) -> Callable[..., 
 def names() -> tuple[str, ...]:
     """Registered env names, sorted."""
     return tuple(sorted(_REGISTRY))
+
+
+def parse_options(items: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """['a=1', 'b=(2, 3)', 'c=text'] → {'a': 1, 'b': (2, 3), 'c': 'text'}: Python literals, else
+    the bare string; an item without KEY= raises ValueError naming it."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"option {item!r} must be KEY=VALUE")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def make(name: str, **overrides: Any) -> GoalEnv:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import ast
 import csv
 import os
+
+from envs_mjx.base import parse_options
 
 
 def int_list(parser: argparse.ArgumentParser, flag: str, text: str) -> list[int]:
@@ -18,19 +19,15 @@ def int_list(parser: argparse.ArgumentParser, flag: str, text: str) -> list[int]
 
 def overrides(parser: argparse.ArgumentParser, items: list[str], flag: str = "--set",
               allowed: set[str] | None = None) -> dict:
-    """['a=1', 'b=(2, 3)', 'c=text'] → {'a': 1, 'b': (2, 3), 'c': 'text'} (Python literals, else
-    the bare string); a malformed item or a key outside `allowed` is a parser error."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key or (allowed is not None and key not in allowed):
-            known = f" with KEY one of {', '.join(sorted(allowed))}" if allowed else ""
-            parser.error(f"{flag} {item!r} must be KEY=VALUE{known}")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
+    """['a=1', 'b=(2, 3)', 'c=text'] → {'a': 1, 'b': (2, 3), 'c': 'text'} (`parse_options`); a
+    malformed item or a key outside `allowed` is a parser error."""
+    try:
+        out = parse_options(items)
+    except ValueError as e:
+        parser.error(f"{flag}: {e}")
+    bad = sorted(set(out) - allowed) if allowed is not None else []
+    if bad:
+        parser.error(f"{flag} keys {bad} not among {', '.join(sorted(allowed))}")
     return out
 
 

@@ -100,6 +100,8 @@ class TrainConfig:
     (resolved by `resolve`)."""
 
     env: str = "PointUMaze"
+    # KEY=VALUE overrides of the env's own config, e.g. ("preset=warp",): AntUMaze on MuJoCo Warp
+    env_options: tuple[str, ...] = ()
     preset: Literal["paper", "official"] = "paper"
     seed: int = 0
     total_env_steps: int = 500_000

@@ -59,9 +59,14 @@ class Schedule:
     evaluate: bool
 
 
+def make_env(config: TrainConfig) -> envs_mjx.GoalEnv:
+    """The run's env: `config.env` with `config.env_options` (KEY=VALUE) applied."""
+    return envs_mjx.make(config.env, **envs_mjx.base.parse_options(config.env_options))
+
+
 @functools.cache
 def horizon(config: TrainConfig) -> int:
-    return envs_mjx.make(config.env).horizon
+    return make_env(config).horizon
 
 
 def schedule(config: TrainConfig, round_index: int) -> Schedule:
@@ -100,7 +105,7 @@ class Program:
 
     def __init__(self, config: TrainConfig):
         self.config = config = resolve(config)
-        self.env = envs_mjx.make(config.env)
+        self.env = make_env(config)
         self.c = config.constants
         env = self.env
         if config.num_goals > config.pool_trajectories:
