@@ -59,7 +59,10 @@ convergence. Preset "warp" runs the fast options on Warp with the reference's 10
 iterations: with 4 / 8 (not converged, and Warp and JAX differ in what they do then) its gait
 drifted from the reference (64 episodes, CPU: mean displacement after 300 steps (−0.31, 0.35)
 vs native (0.24, −0.02), ≈ 3 standard errors; 100 / 50: (−0.05, 0.23), MJX-JAX 4 / 8:
-(−0.06, 0.15)). Warp data has leaves without an env axis (the contact pool), so batches are
+(−0.06, 0.15)), and it is slower on the GPU too. Env steps/s on one H100 (session 6, 32,768
+envs): JAX default 0.58M, preset "warp" **1.51M** (4 / 8 iterations 1.20M, CG 0.29M, 7 Euler
+substeps 1.72M), the reference physics (preset "official" on Warp) 0.62M; 131,072 envs: 1.74M
+(7 substeps 1.99M). Warp data has leaves without an env axis (the contact pool), so batches are
 merged with `base.select`, never a plain `jax.tree.map(jnp.where, …)`.
 
 Non-finite physics: if any of qpos/qvel becomes non-finite after a step, that env is reset to a
