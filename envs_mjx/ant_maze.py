@@ -54,8 +54,9 @@ physics: RK4, dt 0.01 × 5, every geom colliding, every contact slot, MuJoCo's d
 Implementation (`impl`): "jax" (MJX-JAX, the default) or "warp" (MuJoCo Warp through MJX, the
 optional `warp` extra: warp-lang 1.18.0; CUDA GPUs, and CPUs through Warp's LLVM backend). Warp
 keeps every active contact in one pool shared by the batch (`naconmax`, ≥ 8 per env; it ignores
-`max_contact_points`) and `njmax` constraint rows per env, and stops each env's solver at
-convergence. Preset "warp" runs the fast options on Warp with the reference's 100 / 50 solver
+`max_contact_points`; a pool too small makes Warp print "narrowphase overflow - please increase
+… naconmax" and drop contacts) and `njmax` constraint rows per env, and stops each env's solver
+at convergence. Preset "warp" runs the fast options on Warp with the reference's 100 / 50 solver
 iterations: with 4 / 8 (not converged, and Warp and JAX differ in what they do then) its gait
 drifted from the reference (64 episodes, CPU: mean displacement after 300 steps (−0.31, 0.35)
 vs native (0.24, −0.02), ≈ 3 standard errors; 100 / 50: (−0.05, 0.23), MJX-JAX 4 / 8:

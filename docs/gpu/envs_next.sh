@@ -7,6 +7,8 @@
 # (native flip rates 3.9% / 1.6% vs 3.1% / 0.8% at 8), alone and with 3 / 6 iterations. Failed
 # there, so not measured: 4 contact slots (gait median 0.96 < 1.0), the CG solver (6 of 16 ants
 # flip), 2 / 4 and 4 / 4 iterations (session 4). Adopt a setting only where it is faster.
+# Session 6 (H100) measured the Sawyer rows (3.85M / 3.85M at 32,768) and moved the Ant's
+# speed question to MuJoCo Warp (docs/gpu/warp_bench.sh); the MJX-JAX Ant rows here are unrun.
 [ -f .whl/install.sh ] && source .whl/install.sh  # else the caller set PYTHONPATH
 (
 nvidia-smi --query-gpu=name,memory.total --format=csv
