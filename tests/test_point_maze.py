@@ -524,15 +524,11 @@ def test_registry_and_overrides():
         assert spec.action_low == (-1.0, -0.25) and spec.action_high == (1.0, 0.25)
     m = envs_mjx.make("PointUMaze", **REFERENCE_PHYSICS).mj_model
     assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and m.opt.timestep == 0.02
-    # the trainer's --env-options: KEY=VALUE items, literals where they parse
+    # KEY=VALUE options (the trainer's --env-options), literals where they parse
     opts = envs_mjx.base.parse_options(["horizon=7", "integrator=rk4", "timestep=0.02"])
     assert opts == {"horizon": 7, "integrator": "rk4", "timestep": 0.02}
     with pytest.raises(ValueError, match="'horizon'"):
         envs_mjx.base.parse_options(["horizon"])
-    from outpace_jax import trainer  # noqa: PLC0415
-    from outpace_jax.config import TrainConfig  # noqa: PLC0415
-
-    assert trainer.make_env(TrainConfig(env_options=("horizon=7",))).horizon == 7
 
 
 # ---- physics choice: fast (Euler, merged walls) vs reference physics -------------------------

@@ -9,7 +9,7 @@ import pytest
 
 from outpace_jax import checkpoint
 from outpace_jax.config import TrainConfig, resolve
-from outpace_jax.trainer import Program, Runner, schedule
+from outpace_jax.trainer import Program, Runner, make_env, schedule
 
 TINY = TrainConfig(
     env="PointUMaze", num_envs=4, num_goals=4, pool_trajectories=8, seed_steps=400,
@@ -60,6 +60,10 @@ def test_schedule_matches_per_step_loop(num_envs):
 def test_bad_config_names_the_field(field, value, match):
     with pytest.raises(ValueError, match=match):
         dataclasses.replace(TrainConfig(), **{field: value})
+
+
+def test_env_options_reach_the_env():
+    assert make_env(TrainConfig(env_options=("horizon=7",))).horizon == 7
 
 
 def test_more_goals_than_pool_raises():
