@@ -40,8 +40,13 @@ class GoalEnvSpec:
     final_goal: tuple[float, ...]
     goal_low: tuple[float, ...]
     goal_high: tuple[float, ...]
-    action_low: tuple[float, ...]
+    action_low: tuple[float, ...]  # the action box (random warm-up actions are drawn from it)
     action_high: tuple[float, ...]
+    # What `step` clips actions to; None: the action box. The point mazes apply a wider range
+    # than their box, as the reference does (its policy's output reaches the physics
+    # unclipped up to the policy's own clamp to [−1, 1]).
+    clip_low: tuple[float, ...] | None = None
+    clip_high: tuple[float, ...] | None = None
 
     def __post_init__(self):
         for field in ("final_goal", "goal_low", "goal_high"):
@@ -49,8 +54,8 @@ class GoalEnvSpec:
                 raise ValueError(
                     f"{self.name}: {field} must have goal_size={self.goal_size} entries"
                 )
-        for field in ("action_low", "action_high"):
-            if len(getattr(self, field)) != self.action_size:
+        for field in ("action_low", "action_high", "clip_low", "clip_high"):
+            if getattr(self, field) is not None and len(getattr(self, field)) != self.action_size:
                 raise ValueError(
                     f"{self.name}: {field} must have action_size={self.action_size} entries"
                 )
@@ -131,7 +136,8 @@ class GoalEnv(Env, abc.ABC):
         )
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One env step. Actions are clipped to the box; NaN actions become zeros (counted in
+        """One env step. Actions are clipped to `clip_low`/`clip_high` (default: the action box);
+        NaN actions become zeros (counted in
         `metrics["nan_actions"]`; under `jax_debug_nans` they raise instead)."""
         action = jnp.asarray(action, jnp.float32)
         if action.shape != (self.spec.action_size,):
@@ -141,7 +147,7 @@ class GoalEnv(Env, abc.ABC):
             )
         bad = jnp.any(jnp.isnan(action))
         action = jnp.where(jnp.isnan(action), 0.0, action)
-        action = jnp.clip(action, self.action_low, self.action_high)
+        action = jnp.clip(action, self._clip_low, self._clip_high)
         with _physics_context():
             pipeline_state, raw_obs, ag = self._step_physics(state.pipeline_state, action)
         goal = state.info["goal"]
@@ -206,6 +212,14 @@ class GoalEnv(Env, abc.ABC):
     @property
     def action_high(self) -> jax.Array:
         return jnp.asarray(self.spec.action_high, jnp.float32)
+
+    @property
+    def _clip_low(self) -> jax.Array:
+        return jnp.asarray(self.spec.clip_low or self.spec.action_low, jnp.float32)
+
+    @property
+    def _clip_high(self) -> jax.Array:
+        return jnp.asarray(self.spec.clip_high or self.spec.action_high, jnp.float32)
 
     def _policy_obs(self, raw_obs: jax.Array, ag: jax.Array, goal: jax.Array) -> jax.Array:
         return jnp.concatenate([raw_obs, ag, goal], axis=-1).astype(jnp.float32)

@@ -3,6 +3,8 @@
 The agent is a point (sphere r = 0.5 plus a non-colliding "arrow" box) on slide-x, slide-y and
 hinge-z joints. A step is kinematic, as in the reference env:
 
+    a1 clipped to ±turn_clip (default 1: the policy's range, applied unclipped as in the reference;
+    the action box a1 ∈ [−0.25, 0.25] only shapes random warm-up actions);
     θ ← wrap(θ + a1) into [−π, π] (once);  x ← x + cos θ·a0;  y ← y + sin θ·a0;
     qvel ← clip(qvel, ±10);  one MuJoCo step (dt 0.02);
     manual wall check on the move old→new (lines 0.4 outside the wall faces): at the nearest
@@ -105,6 +107,11 @@ class PointMazeConfig:
     restitution: float = 0.8
     reset_noise: float = 0.1  # qpos ~ U(±noise), qvel ~ N(0, noise²)
     horizon: int | None = None  # None: the maze's SPEC horizon
+    # The turn a1 that reaches the physics is clipped to ±turn_clip. The action box is
+    # a1 ∈ [−0.25, 0.25] (random warm-up actions), but the reference applies its policy's
+    # output, clamped to [−1, 1], unclipped: 1.0 reproduces that (a 90° turn in 2 steps);
+    # 0.25 confines the policy to the box (three quarters of its turn range then do nothing).
+    turn_clip: float = 1.0
 
     def __post_init__(self):
         if self.integrator not in ("euler", "rk4"):
@@ -114,6 +121,8 @@ class PointMazeConfig:
         base.check_solver(self.solver, self.solver_iterations, self.ls_iterations)
         if self.horizon is not None and self.horizon < 1:
             raise ValueError(f"horizon {self.horizon} must be ≥ 1")
+        if not 0.0 < self.turn_clip <= math.pi:
+            raise ValueError(f"turn_clip {self.turn_clip} must be in (0, π]")
 
 
 # The reference env's physics (slow in MJX): make(name, **REFERENCE_PHYSICS).
@@ -221,6 +230,8 @@ class PointMazeEnv(base.GoalEnv):
             goal_high=facts.goal_high,
             action_low=(-1.0, -0.25),
             action_high=(1.0, 0.25),
+            clip_low=(-1.0, -config.turn_clip),
+            clip_high=(1.0, config.turn_clip),
         )
         self.mjcf = build_mjcf(self.layout, config)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)

@@ -31,11 +31,11 @@ Two implementations of ``predict`` compute the same function:
 Inputs are multiplied by ``config.input_scale`` first; distances are measured in that scaled
 space (the reference feeds scaled goals to meta-NML, so its distances are scaled too).
 
-Context sampling follows the reference: every query draws its own ``n_context`` indices
-uniformly *with replacement* from the pool (``np.random.choice`` default). A deterministic
-"shared" mode (``context_idx`` of shape [K], the same points for every query) and explicit
-per-query indices ([Q, K]) are accepted too; both implementations give the same numbers for the
-same indices.
+Context sampling follows the reference: every query draws, for each of its two labels
+separately, ``n_context`` distinct pool points (uniform without replacement, as a permutation
+of the pool does). Explicit indices are accepted too: [K] (the same points for every query and
+label), [Q, K] (per query, shared by its labels) or [Q, 2, K] (per query and label); both
+implementations give the same numbers for the same indices.
 
 Meta-training (Alg. 2): second-order MAML through ``jax.grad`` of the inner SGD step, Adam with
 the learning rate as a pytree leaf of the state, ``tasks_per_step`` tasks ``vmap``ped per step.
@@ -367,9 +367,14 @@ def context_from_data(data: MetaNMLData) -> tuple[jnp.ndarray, jnp.ndarray]:
 
 def sample_context_indices(rng: jax.Array, n_queries: int, pool_size: int, n_context: int
                            ) -> jnp.ndarray:
-    """Reference semantics: every query draws its own n_context pool indices uniformly with
-    replacement → int32 [Q, n_context]."""
-    return jax.random.randint(rng, (n_queries, n_context), 0, pool_size, jnp.int32)
+    """Reference semantics: for every query and each of its two labels, n_context distinct pool
+    indices, uniform without replacement (the top n_context of i.i.d. uniform keys, i.e. the
+    head of a random permutation) → int32 [Q, 2, n_context]. Requires n_context <= pool_size."""
+    if n_context > pool_size:
+        raise ValueError(f"n_context={n_context} exceeds the pool's {pool_size} points "
+                         "(drawn without replacement)")
+    keys = jax.random.uniform(rng, (n_queries, 2, pool_size))
+    return jax.lax.top_k(keys, n_context)[1].astype(jnp.int32)
 
 
 def _chunks(n: int, chunk: int) -> tuple[int, int]:
@@ -399,7 +404,7 @@ def _combine(logp1_of_1: jnp.ndarray, logp0_of_0: jnp.ndarray) -> jnp.ndarray:
 
 def _predict_naive(params: Params, q: jnp.ndarray, cx: jnp.ndarray, cy: jnp.ndarray,
                    idx: jnp.ndarray, config: CNMLConfig) -> jnp.ndarray:
-    """q [Q, D] scaled; pool cx [M, D] scaled, cy [M]; idx [Q, K] → p [Q]."""
+    """q [Q, D] scaled; pool cx [M, D] scaled, cy [M]; idx [Q, 2, K] → p [Q]."""
 
     def one(qi, ii, label):
         x = jnp.concatenate([qi[None], cx[ii]], 0)
@@ -410,7 +415,8 @@ def _predict_naive(params: Params, q: jnp.ndarray, cx: jnp.ndarray, cy: jnp.ndar
         return jax.nn.log_softmax(mlp_apply(adapted, qi))[label]
 
     labels = jnp.arange(2, dtype=jnp.int32)
-    per_label = jax.vmap(jax.vmap(one, (None, None, 0)), (0, 0, None))
+    # idx [C, 2, K]: each label of a query has its own context points.
+    per_label = jax.vmap(jax.vmap(one, (None, 0, 0)), (0, 0, None))
 
     def chunk(qc, ic):
         lp = per_label(qc, ic, labels)  # [C, 2]
@@ -443,32 +449,30 @@ def _forward_trace(params: Params, x: jnp.ndarray):
 
 
 def _pool_dot(h: jnp.ndarray, pool: jnp.ndarray, idx: jnp.ndarray, mode: str) -> jnp.ndarray:
-    """h [C, L, d] · pool[idx] → [C, L, K] for pool [M, d], idx [C, K]."""
+    """h [C, 1 or L, d] · pool[idx] → [C, L, K] for pool [M, d], idx [C, L, K] (L labels)."""
     if mode == "dense":
-        full = h @ pool.T  # [C, L, M]
-        ii = jnp.broadcast_to(idx[:, None, :], (*h.shape[:2], idx.shape[1]))
-        return jnp.take_along_axis(full, ii, axis=2)
-    g = pool[idx]  # [C, K, d]
+        full = jnp.broadcast_to(h @ pool.T, (*idx.shape[:2], pool.shape[0]))  # [C, L, M]
+        return jnp.take_along_axis(full, idx, axis=2)
+    g = pool[idx]  # [C, L, K, d]
     if mode == "gather":
-        return jnp.einsum("cld,ckd->clk", h, g)
-    return jnp.sum(h[:, :, None, :] * g[:, None, :, :], axis=-1)
+        return jnp.einsum("cld,clkd->clk", jnp.broadcast_to(h, (*idx.shape[:2], h.shape[-1])), g)
+    return jnp.sum(h[:, :, None, :] * g, axis=-1)
 
 
 def _pool_combine(coef: jnp.ndarray, pool: jnp.ndarray, idx: jnp.ndarray, mode: str
                   ) -> jnp.ndarray:
-    """Σ_k coef[c, l, k] pool[idx[c, k]] → [C, L, d] for coef [C, L, K], pool [M, d]."""
+    """Σ_k coef[c, l, k] pool[idx[c, l, k]] → [C, L, d] for coef, idx [C, L, K], pool [M, d]."""
     c, nl, k = coef.shape
     if mode == "dense":
         rows = jnp.broadcast_to(jnp.arange(c)[:, None, None], coef.shape)
         labs = jnp.broadcast_to(jnp.arange(nl)[None, :, None], coef.shape)
-        cols = jnp.broadcast_to(idx[:, None, :], coef.shape)
-        # Scatter-add, so repeated indices (sampling with replacement) add up.
-        full = jnp.zeros((c, nl, pool.shape[0]), coef.dtype).at[rows, labs, cols].add(coef)
+        # Scatter-add, so repeated indices (explicit indices may repeat) add up.
+        full = jnp.zeros((c, nl, pool.shape[0]), coef.dtype).at[rows, labs, idx].add(coef)
         return full @ pool
-    g = pool[idx]  # [C, K, d]
+    g = pool[idx]  # [C, L, K, d]
     if mode == "gather":
-        return jnp.einsum("clk,ckd->cld", coef, g)
-    return jnp.sum(coef[..., None] * g[:, None, :, :], axis=2)
+        return jnp.einsum("clk,clkd->cld", coef, g)
+    return jnp.sum(coef[..., None] * g, axis=2)
 
 
 @flax.struct.dataclass
@@ -505,7 +509,7 @@ def prepare_context(params: Params, context: Sequence[jnp.ndarray],
 
 def _predict_fast(params: Params, q: jnp.ndarray, pool: PreparedContext, idx: jnp.ndarray,
                   config: CNMLConfig, pool_mode: str) -> jnp.ndarray:
-    """Low-rank form of ``_predict_naive``: q [Q, D] scaled, idx [Q, K] → p [Q].
+    """Low-rank form of ``_predict_naive``: q [Q, D] scaled, idx [Q, 2, K] → p [Q].
 
     With g_i = a_i (p_1,i − y_i) and u_{l,i} the unadapted backprop of (−1, 1), for each query
     and label c: z'_l = h'_{l−1} W_l + b_l − α [Σ_ctx g_i (h'_{l−1}·h_{l−1,i} + 1) u_{l,i}
@@ -519,12 +523,12 @@ def _predict_fast(params: Params, q: jnp.ndarray, pool: PreparedContext, idx: jn
 
     def chunk(qc, ic):
         qh, qu, qp1 = _forward_trace(params, qc)
-        wc = _dist_weights(cx[ic], qc, config)  # [C, K]
-        denom = config.query_weight + jnp.sum(wc, axis=1)
-        a_ctx = wc / denom[:, None]  # [C, K]
-        a_q = config.query_weight / denom  # [C]
-        g_q = a_q[:, None] * (qp1[:, None] - jnp.arange(2, dtype=jnp.float32)[None, :])  # [C, 2]
-        a_s = a_ctx * pool_s[ic]  # [C, K] = g_i of the context points
+        wc = _dist_weights(cx[ic], qc[:, None, :], config)  # [C, 2, K]: per label
+        denom = config.query_weight + jnp.sum(wc, axis=2)  # [C, 2]
+        a_ctx = wc / denom[..., None]  # [C, 2, K]
+        a_q = config.query_weight / denom  # [C, 2]
+        g_q = a_q * (qp1[:, None] - jnp.arange(2, dtype=jnp.float32)[None, :])  # [C, 2]
+        a_s = a_ctx * pool_s[ic]  # [C, 2, K] = g_i of the context points
 
         hp = qc[:, None, :]  # h'_0, the same for both labels: [C, 1, D]
         for layer in range(n_layers):
@@ -532,13 +536,13 @@ def _predict_fast(params: Params, q: jnp.ndarray, pool: PreparedContext, idx: jn
             own = g_q * (jnp.sum(hp * qh[layer][:, None, :], -1) + 1.0)  # [C, 2]
             if layer == n_layers - 1:
                 # u_L ≡ (−1, 1): the context sum is h'·v + Σ g_i with v = Σ g_i h_{L−1,i}.
-                v = _pool_combine(a_s[:, None, :], pool_h[layer], ic, pool_mode)  # [C, 1, d]
-                ctx = jnp.sum(hp * v, -1) + jnp.sum(a_s, 1)[:, None]  # [C, 2]
+                v = _pool_combine(a_s, pool_h[layer], ic, pool_mode)  # [C, 2, d]
+                ctx = jnp.sum(hp * v, -1) + jnp.sum(a_s, 2)  # [C, 2]
                 corr = (ctx + own)[..., None] * sign[None, None, :]
                 hp = _dense(hp, w, b) - lr * corr
             else:
-                dots = _pool_dot(hp, pool_h[layer], ic, pool_mode)  # [C, 1 or 2, K]
-                coef = a_ctx[:, None, :] * (dots + 1.0)
+                dots = _pool_dot(hp, pool_h[layer], ic, pool_mode)  # [C, 2, K]
+                coef = a_ctx * (dots + 1.0)
                 ctx = _pool_combine(coef, pool_su[layer], ic, pool_mode)  # [C, 1 or 2, d]
                 corr = ctx + own[..., None] * qu[layer][:, None, :]
                 hp = jax.nn.relu(_dense(hp, w, b) - lr * corr)  # [C, 2, d]
@@ -565,9 +569,9 @@ def predict(params: Params, queries: jnp.ndarray,
     """p_CNML(e=1|q) [Q] for queries [Q, D] (raw, unscaled).
 
     context: (x [M, D] raw, y [M] int labels) — the finetune pool — or a ``PreparedContext``
-    of it for these params. Each query uses n_context pool points: ``context_idx`` [Q, K]
-    (per query), [K] (shared by all queries), or, when None, drawn with
-    ``sample_context_indices(rng, …)`` (reference semantics; rng required).
+    of it for these params. Each query and label uses n_context pool points: ``context_idx``
+    [Q, 2, K] (per query and label), [Q, K] (per query), [K] (shared by all queries), or, when
+    None, drawn with ``sample_context_indices(rng, …)`` (reference semantics; rng required).
     """
     _check_dim(params, queries, "queries")
     pool = context if isinstance(context, PreparedContext) else None
@@ -588,9 +592,12 @@ def predict(params: Params, queries: jnp.ndarray,
             raise ValueError("rng is required when context_idx is None")
         context_idx = sample_context_indices(rng, nq, m, config.n_context)
     elif context_idx.ndim == 1:
-        context_idx = jnp.broadcast_to(context_idx[None, :], (nq, context_idx.shape[0]))
-    if context_idx.ndim != 2 or context_idx.shape[0] != nq:
-        raise ValueError(f"context_idx must be [K] or [{nq}, K], got {context_idx.shape}")
+        context_idx = jnp.broadcast_to(context_idx, (nq, 2, context_idx.shape[0]))
+    elif context_idx.ndim == 2 and context_idx.shape[0] == nq:
+        context_idx = jnp.broadcast_to(context_idx[:, None, :], (nq, 2, context_idx.shape[1]))
+    if context_idx.ndim != 3 or context_idx.shape[:2] != (nq, 2):
+        raise ValueError(f"context_idx must be [K], [{nq}, K] or [{nq}, 2, K], got "
+                         f"{context_idx.shape}")
     context_idx = jnp.asarray(context_idx, jnp.int32)
     q = jnp.asarray(queries, jnp.float32) * config.input_scale
     impl, pool_mode = resolve_impl(config)

@@ -89,6 +89,7 @@ class HParams:
     guidance_c: jnp.ndarray
     goal_noise: jnp.ndarray
     reward_max: jnp.ndarray  # upper clip of the shaped reward (inf: none), any reward form
+    f_adam_eps: jnp.ndarray  # f_φ's Adam ε: the env's SAC ε, as in the reference
 
 
 SWEEPABLE = tuple(f.name for f in dataclasses.fields(HParams))
@@ -105,24 +106,32 @@ class TrainConfig:
     preset: Literal["paper", "official"] = "paper"
     seed: int = 0
     total_env_steps: int = 500_000
-    num_envs: int = 20  # E parallel training episodes per round
+    # E parallel training episodes per round. A round collects E episodes, then makes its
+    # SAC updates, so the policy is refreshed every E·T env steps; the reference collects one
+    # episode at a time and updates after every env step. E = 1 is the closest (the policy
+    # is one episode old at most); larger E trades that for throughput.
+    num_envs: int = 1
     num_goals: int = 20  # K curriculum goals per proposal
-    goal_every_rounds: int = 1  # 20 episodes per proposal with E = 20
+    goal_every_rounds: int = 20  # rounds per proposal: every 20 episodes with E = 1
     seed_steps: int | None = None
     utd: float = 1.0  # SAC updates per env step
     batch_size: int = 512
     sac_hidden: tuple[int, ...] = (512, 512, 512)
     sac_dtype: Literal["float32", "bfloat16"] = "float32"  # SAC matmul dtype (params stay f32)
     temperature_rule: Literal["sac", "clipped"] | None = None
+    # Every buffer is a FIFO of transitions (replay.py). B_f is a recent window of the main
+    # buffer's data (10k transitions U/N, 20k Spiral, 50k Ant, 30k Sawyer); the post-success
+    # buffer has B_f's capacity in the reference (None: that).
     buffer_capacity: int = 3_000_000  # main buffer, transitions
-    post_capacity: int = 300_000  # post-success buffer, transitions
+    post_capacity: int | None = None
     bf_capacity: int | None = None
     future_p: float = 0.8
     post_frac: float = 0.2
     f_ensemble: int = 5
     f_hidden: tuple[int, ...] = (64, 64)
     f_activation: Literal["relu", "tanh"] | None = None
-    f_every: int = 1000  # env steps between f_φ blocks
+    f_every: int = 1000  # env steps between f_φ blocks (at multiples ≥ seed_steps)
+    f_first_step: int | None = None  # an extra first block (None: seed_steps // 2, reference)
     f_steps: int = 10
     f_batch: int = 512
     reward: Literal["potential", "sparse"] = "potential"
@@ -134,18 +143,26 @@ class TrainConfig:
     # critic diverged, Q mean +93); inf for the "official" form, unclipped in the reference.
     reward_max: float | None = None
     cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
-    cnml_every: int = 3000  # env steps between meta-NML epochs
+    cnml_every: int = 3000  # env steps between meta-NML epochs (at multiples ≥ seed_steps)
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
     cnml_first_epochs: int = 3
     cnml_points: int = 512  # points per epoch → 2·points tasks
     cnml_outer_points: int = 1023  # per class in the outer set (SPEC: 1023 + the query)
     cnml_second_order: bool = True
+    # Per class in the finetune context of each p_CNML call (reference: a fresh set of
+    # 1,024 G+ samples with replacement and 1,024 main-buffer achieved goals per call, from
+    # which each query and label draws its 63 points without replacement).
+    cnml_context_points: int = 1024
     num_outcomes: int = 100  # |G+| examples
     outcome_noise_law: Literal["uniform", "normal"] | None = None
     pool_trajectories: int = 100
     candidate_stride: int | None = None
     cost: Literal["outpace", "only_cnml", "only_f"] = "outpace"
-    cost_form: Literal["paper", "objective", "official"] | None = None  # objective: uses c
+    # objective: uses c. The temporal-distance term v(s) is −f(ag₀, s) in the "official"
+    # form (reference, then min-max scaled) and f(s, s) − f(ag₀, s) in "paper" / "objective":
+    # f is goal-conditioned, so each candidate s has its own offset f(s, s), which the
+    # paper-form reward subtracts too; unanchored, the cost would rank candidates by it.
+    cost_form: Literal["paper", "objective", "official"] | None = None
     matcher: Literal["auction", "sinkhorn", "hungarian", "scipy"] = "auction"
     explore_every: int = 10  # post-success goal switch period
     explore_candidates: int = 10
@@ -163,15 +180,17 @@ class TrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r}; choose one of {PRESETS}")
         positive = ("total_env_steps", "num_envs", "num_goals", "goal_every_rounds",
-                    "batch_size", "buffer_capacity", "post_capacity", "f_ensemble", "f_every",
+                    "batch_size", "buffer_capacity", "f_ensemble", "f_every",
                     "f_steps", "f_batch", "cnml_every", "cnml_points", "cnml_outer_points",
+                    "cnml_context_points",
                     "num_outcomes", "pool_trajectories", "explore_every",
                     "explore_candidates", "eval_every", "eval_episodes", "log_every_rounds",
                     "checkpoint_every")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
-        for name in ("seed_steps", "bf_capacity", "candidate_stride", "cnml_first_step"):
+        for name in ("seed_steps", "bf_capacity", "post_capacity", "candidate_stride",
+                     "cnml_first_step", "f_first_step"):
             v = getattr(self, name)
             if v is not None and v < (1 if name == "candidate_stride" else 0):
                 raise ValueError(f"{name}={v} must be non-negative")
@@ -202,15 +221,21 @@ def resolve(config: TrainConfig) -> TrainConfig:
         seed_steps=c.seed_steps,
         cnml_first_step=c.cnml_first_step,
         bf_capacity=c.bf_capacity,
+        post_capacity=config.bf_capacity or c.bf_capacity,
         candidate_stride=c.candidate_stride,
         temperature_rule="clipped" if off else "sac",
         f_activation="tanh" if off else "relu",
-        reward_form="official" if off else "paper",
+        # The paper's reward f(s′, g) − f(g, g) at the official statistics' scale: with the
+        # paper's bound b = 1 the unscaled difference grows like the steps to the goal (tens
+        # per step), which a γ = 0.99 critic regresses poorly; "paper" keeps it unscaled.
+        reward_form="official" if off else "scaled",
         cost_form="official" if off else "paper",
         outcome_noise_law="normal" if off else "uniform",
     )
     fill = {k: v for k, v in fill.items() if getattr(config, k) is None}
     config = dataclasses.replace(config, **fill)
+    if config.f_first_step is None:
+        config = dataclasses.replace(config, f_first_step=config.seed_steps // 2)
     if config.reward_max is None:
         config = dataclasses.replace(
             config, reward_max=math.inf if config.reward_form == "official" else 0.0)
@@ -227,6 +252,7 @@ def default_hparams(config: TrainConfig) -> HParams:
         f_target_noise=c.f_target_noise, cnml_lr=1e-3, L=c.L, guidance_c=4.0,
         goal_noise=c.goal_noise,
         reward_max=config.reward_max,
+        f_adam_eps=c.adam_eps,
     )
     return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
 
@@ -237,12 +263,12 @@ def cpu_demo(config: TrainConfig) -> TrainConfig:
         config, total_env_steps=min(config.total_env_steps, 40_000),
         sac_hidden=(128, 128), cnml_hidden=(128, 128), batch_size=256, utd=0.25,
         cnml_points=128, cnml_outer_points=256, eval_every=10_000,
-        buffer_capacity=200_000, post_capacity=50_000,
+        buffer_capacity=200_000, num_envs=4, goal_every_rounds=5,
     )
 
 
 def cpu_smoke(config: TrainConfig) -> TrainConfig:
     """`cpu_demo` nets with the fewest envs and the smallest buffers: a seconds-long smoke run
     of every piece (benchmarks' --quick, the batched-init regression test)."""
-    return dataclasses.replace(cpu_demo(config), num_envs=4, num_goals=4, pool_trajectories=8,
-                               buffer_capacity=20_000, post_capacity=5_000)
+    return dataclasses.replace(cpu_demo(config), num_goals=4, pool_trajectories=8,
+                               goal_every_rounds=1, buffer_capacity=20_000, bf_capacity=5_000)

@@ -2,7 +2,7 @@
 
     f = potential.init(rng, potential.PotentialConfig(), goal_size=2, hparams=PotentialHParams())
     f, metrics = potential.train_block(f, batches, rng)          # 10 steps of Eq. 5
-    f = potential.refresh_stats(f, next_ag, goal)                # "official" reward statistics
+    f = potential.refresh_stats(f, values)       # reward statistics, from `batch_values`
     r = potential.reward(f, next_ag, goal)                       # [...]
 
 An ensemble (default 5) of MLPs on concat(ag, goal); `value` is the ensemble mean. Each member m
@@ -165,11 +165,16 @@ def value(state: PotentialState, ag: jax.Array, goal: jax.Array) -> jax.Array:
     return jnp.mean(members(state, ag, goal), axis=0)
 
 
-def loss(state: PotentialState, params, batch: Batch, noise: jax.Array):
-    """Eq. 5 summed over members. batch: [B, G] fields; noise [B, G] standard normal.
+def _target_states(state: PotentialState, batch: Batch, rng: jax.Array) -> jax.Array:
+    """s_g = g + N(0, target_noise²): [B, G], the draw `train_step` uses for this rng."""
+    noise = jax.random.normal(rng, batch.goal.shape, jnp.float32)
+    return batch.goal + state.hparams.target_noise * noise
+
+
+def loss(state: PotentialState, params, batch: Batch, target: jax.Array):
+    """Eq. 5 summed over members. batch: [B, G] fields; target [B, G] the target states s_g.
     -> (loss [], metrics)."""
     hp, cfg, g = state.hparams, state.config, state.goal_size
-    target = batch.goal + hp.target_noise * noise
     # one forward pass over [s; s′; s_g] (3B rows) instead of three
     b = batch.goal.shape[0]
     f_all = _members(cfg, g, params, jnp.concatenate([batch.ag, batch.next_ag, target], 0),
@@ -206,9 +211,9 @@ def train_step(state: PotentialState, batch: Batch, rng: jax.Array):
     `replay.Sample`). -> (state, metrics of scalars)."""
     _check_batch(state, batch, 2)
     batch = Batch(ag=batch.ag, next_ag=batch.next_ag, goal=batch.goal)
-    noise = jax.random.normal(rng, batch.goal.shape, jnp.float32)
+    target = _target_states(state, batch, rng)
     (_, metrics), grads = jax.value_and_grad(
-        lambda p: loss(state, p, batch, noise), has_aux=True)(state.params)
+        lambda p: loss(state, p, batch, target), has_aux=True)(state.params)
     updates, opt_state = _adam(state.hparams).update(grads, state.opt_state)
     params = optax.apply_updates(state.params, updates)
     return state.replace(params=params, opt_state=opt_state, step=state.step + 1), metrics
@@ -245,11 +250,21 @@ def train_block(state: PotentialState, batches: Batch | Callable[[jax.Array], An
     return state, jax.tree.map(jnp.mean, ms)
 
 
-def refresh_stats(state: PotentialState, ag: jax.Array, goal: jax.Array) -> PotentialState:
-    """Set the "official" reward statistics to max and std of f(ag, goal) over the sample
-    ag, goal [N, G] (reference: f(ag(s′), g) of a batch)."""
-    f = value(state, ag, goal)
-    return state.replace(stat_max=jnp.max(f), stat_std=jnp.std(f))
+def batch_values(state: PotentialState, batch: Batch, rng: jax.Array) -> jax.Array:
+    """The values the reference's reward statistics are taken from, for the batch and rng of
+    one `train_step` (call it with the state that step returned): the ensemble-mean f on the
+    step's target states f(s_g, g) and on its policy states f(s, g) → [2B]."""
+    _check_batch(state, batch, 2)
+    target = _target_states(state, batch, rng)
+    return jnp.concatenate([value(state, target, batch.goal), value(state, batch.ag, batch.goal)])
+
+
+def refresh_stats(state: PotentialState, values: jax.Array) -> PotentialState:
+    """Set the reward statistics (used by the "official" and "scaled" forms) to max and std of
+    `values` [...] — in the reference, every `batch_values` of the block just trained
+    (10 steps × 2 × 512 values). Target states are where f is highest, so the max sits above
+    almost every f(s′, g) and the official reward is rarely positive."""
+    return state.replace(stat_max=jnp.max(values), stat_std=jnp.std(values))
 
 
 def reward(state: PotentialState, next_ag: jax.Array, goal: jax.Array) -> jax.Array:

@@ -1,31 +1,35 @@
-"""Trajectory-shaped ring replay buffers on device, with 'future' HER relabelling (SPEC §2).
+"""FIFO replay buffers counted in transitions, on device, with 'future' HER relabelling
+(REFERENCE §2: every buffer of the reference is a transition FIFO).
 
-    buf = replay.init(capacity_episodes=30_000, horizon=100, obs_size=6, goal_size=2,
-                      action_size=2)
+    buf = replay.init(capacity=10_000, obs_size=6, goal_size=2, action_size=2)
     buf = replay.add_episodes(buf, obs, ag, goal, action, start, end)   # E episodes at once
     s = replay.sample(buf, rng, 512, future_p=0.8, success_radius=0.5)
     s = replay.sample_mixed(main, post, rng, 512, frac_b=0.2, success_radius=0.5)
 
-A buffer stores whole episodes — raw obs [C, T+1, O], achieved goal [C, T+1, G], goal [C, T, G],
-action [C, T, A] — plus a per-episode valid range [start, end): transition t (obs[t], action[t],
-obs[t+1]) is in this buffer iff start <= t < end. OUTPACE's three buffers each keep their part
-of an episode: the main buffer the part before the agent first reaches its curriculum goal, the
-post-success buffer the rest, B_f the curriculum-phase part; a whole episode is (0, T).
+A buffer is a ring of N transitions — obs, next_obs [N, O], ag, next_ag [N, G], goal [N, G],
+action [N, A] — written oldest first, so a window of B_f's 10k transitions is exactly the last
+10k, however the episodes were cut. Episodes arrive trajectory-shaped with a valid range
+[start, end) each (transition t = (obs[t], action[t], obs[t+1])); OUTPACE's buffers each keep
+their part of an episode: the main buffer and B_f the part before the agent first reaches its
+curriculum goal, the post-success buffer the rest. A stored range is one HER segment: each
+transition keeps `remaining`, how many later transitions of its segment follow it in the ring.
 
-Sampling is uniform over valid transitions (episode ∝ its valid count, t uniform in its range;
-drawn as one flat index, so exactly uniform). With probability future_p the goal is replaced by
-ag[t′] with t′ uniform in {t+1, …, end} of the same episode (reference HER 'future', 0.8), and
-success = done = ‖next_ag − goal‖ ≤ success_radius is recomputed for every row.
+Sampling is uniform over the stored transitions. With probability future_p the goal is replaced
+by next_ag of a strictly later transition of the same segment, uniform over them, or by the
+transition's own next_ag when it is its segment's last (the reference's 'future' rule, 0.8);
+success = done = ‖next_ag − goal‖ ≤ success_radius is recomputed for every row. A later
+transition of a segment is newer than every earlier one, so it is still stored whenever they
+are: relabelled goals never point at overwritten data.
 
 Empty buffers: `sample` never NaNs; it returns rows gathered from slot 0 (zeros before anything
-was added) with `valid = False`. `sample_mixed` falls back to buffer a when b is empty; the caller
-must not train on rows with `valid = False` (only possible while buffer a itself is empty).
+was added) with `valid = False`. `sample_mixed` falls back to buffer a when b holds fewer
+transitions than its share (as the reference does); the caller must not train on rows with
+`valid = False` (only possible while buffer a itself is empty).
 
-Memory (float32, int32 ranges): bytes = C·[4((T+1)(O+G) + T(G+A)) + 8]. The reference's 3M
-transition main buffer for a point maze (T = 100, O = 6, G = 2, A = 2: C = 30,000 episodes) is
-145,200,008 bytes ≈ 145 MB (≈ 138 MiB); `nbytes` computes it for any env (Ant, T = 300,
-O = 29, A = 8: C = 10,000 → 0.49 GB). `add_episodes` writes with scatter: donate the buffer
-(`jax.jit(..., donate_argnums=0)`) so XLA updates it in place instead of copying it.
+Memory (float32, int32 counters): bytes = N·4·(2O + 3G + A + 1) + 8 (`nbytes`). The reference's
+3M-transition main buffer for a point maze (O = 6, G = 2, A = 2) is 252 MB. `add_episodes`
+writes with scatter: donate the buffer (`jax.jit(..., donate_argnums=0)`) so XLA updates it in
+place instead of copying it.
 """
 
 from __future__ import annotations
@@ -50,24 +54,21 @@ __all__ = [
 
 @struct.dataclass
 class ReplayBuffer:
-    """Ring buffer of C episodes of horizon T. ptr: next slot to write; size: filled slots."""
+    """Ring of N transitions. ptr: next slot to write; size: filled slots (the first `size`)."""
 
-    obs: jax.Array  # [C, T+1, O]
-    ag: jax.Array  # [C, T+1, G]
-    goal: jax.Array  # [C, T, G]
-    action: jax.Array  # [C, T, A]
-    start: jax.Array  # [C] int32
-    end: jax.Array  # [C] int32
+    obs: jax.Array  # [N, O]
+    next_obs: jax.Array  # [N, O]
+    ag: jax.Array  # [N, G]
+    next_ag: jax.Array  # [N, G]
+    goal: jax.Array  # [N, G]
+    action: jax.Array  # [N, A]
+    remaining: jax.Array  # [N] int32: later transitions of the same segment
     ptr: jax.Array  # [] int32
     size: jax.Array  # [] int32
 
     @property
     def capacity(self) -> int:
         return self.obs.shape[0]
-
-    @property
-    def horizon(self) -> int:
-        return self.goal.shape[1]
 
 
 @struct.dataclass
@@ -76,9 +77,10 @@ class Sample:
 
     obs, next_obs: [B, O] raw observations; ag, next_ag: [B, G]; goal: [B, G] (relabelled);
     action: [B, A]; success, done: [B] float32 (1.0 iff ‖next_ag − goal‖ <= radius);
-    relabelled: [B] bool; episode, t: [B] int32 slot and time of the transition;
-    goal_t: [B] int32, t′ of a relabelled goal (else t); valid: [B] bool (False only when the
-    source buffer was empty; such rows are zeros from slot 0).
+    relabelled: [B] bool; index: [B] int32 ring slot of the transition; ahead: [B] int32, how
+    many slots after it the relabelled goal's transition sits (0: its own next_ag, or not
+    relabelled); valid: [B] bool (False only when the source buffer was empty; such rows are
+    zeros from slot 0).
     """
 
     obs: jax.Array
@@ -90,37 +92,31 @@ class Sample:
     success: jax.Array
     done: jax.Array
     relabelled: jax.Array
-    episode: jax.Array
-    t: jax.Array
-    goal_t: jax.Array
+    index: jax.Array
+    ahead: jax.Array
     valid: jax.Array
 
 
-def nbytes(capacity_episodes: int, horizon: int, obs_size: int, goal_size: int,
-           action_size: int) -> int:
-    """Device bytes of a buffer `init` would allocate (float32 data, int32 ranges/counters)."""
-    c, t = capacity_episodes, horizon
-    per_ep = 4 * ((t + 1) * (obs_size + goal_size) + t * (goal_size + action_size)) + 8
-    return c * per_ep + 8
+def nbytes(capacity: int, obs_size: int, goal_size: int, action_size: int) -> int:
+    """Device bytes of a buffer `init` would allocate (float32 data, int32 counters)."""
+    return capacity * 4 * (2 * obs_size + 3 * goal_size + action_size + 1) + 8
 
 
-def init(capacity_episodes: int, horizon: int, obs_size: int, goal_size: int,
-         action_size: int) -> ReplayBuffer:
-    """Empty buffer of `capacity_episodes` slots (all ranges empty)."""
-    for name, v in [("capacity_episodes", capacity_episodes), ("horizon", horizon),
-                    ("obs_size", obs_size), ("goal_size", goal_size),
-                    ("action_size", action_size)]:
+def init(capacity: int, obs_size: int, goal_size: int, action_size: int) -> ReplayBuffer:
+    """Empty buffer of `capacity` transitions."""
+    for name, v in [("capacity", capacity), ("obs_size", obs_size),
+                    ("goal_size", goal_size), ("action_size", action_size)]:
         if int(v) < 1:
             raise ValueError(f"{name}={v} must be >= 1")
-    c, t = capacity_episodes, horizon
-    f32 = jnp.float32
+    n, f32 = capacity, jnp.float32
     return ReplayBuffer(
-        obs=jnp.zeros((c, t + 1, obs_size), f32),
-        ag=jnp.zeros((c, t + 1, goal_size), f32),
-        goal=jnp.zeros((c, t, goal_size), f32),
-        action=jnp.zeros((c, t, action_size), f32),
-        start=jnp.zeros((c,), jnp.int32),
-        end=jnp.zeros((c,), jnp.int32),
+        obs=jnp.zeros((n, obs_size), f32),
+        next_obs=jnp.zeros((n, obs_size), f32),
+        ag=jnp.zeros((n, goal_size), f32),
+        next_ag=jnp.zeros((n, goal_size), f32),
+        goal=jnp.zeros((n, goal_size), f32),
+        action=jnp.zeros((n, action_size), f32),
+        remaining=jnp.zeros((n,), jnp.int32),
         ptr=jnp.zeros((), jnp.int32),
         size=jnp.zeros((), jnp.int32),
     )
@@ -128,14 +124,13 @@ def init(capacity_episodes: int, horizon: int, obs_size: int, goal_size: int,
 
 def add_episodes(buf: ReplayBuffer, obs: jax.Array, ag: jax.Array, goal: jax.Array,
                  action: jax.Array, start: jax.Array, end: jax.Array) -> ReplayBuffer:
-    """Write E episodes into the next E slots (ring: overwrites the oldest).
+    """Append the valid transitions of E episodes, episode by episode, oldest overwritten first.
 
     obs [E, T+1, O], ag [E, T+1, G], goal [E, T, G], action [E, T, A], start/end [E] int
-    (valid transitions t ∈ [start, end); clipped to 0 <= start <= end <= T; start == end is an
-    empty range that is never sampled). Requires E <= capacity.
+    (valid transitions t ∈ [start, end); clipped to 0 <= start <= end <= T; start == end adds
+    nothing). When the call brings more than N transitions, only its newest N are kept.
     """
-    e = obs.shape[0]
-    c, t = buf.capacity, buf.horizon
+    e, t = goal.shape[0], goal.shape[1]
     want = {
         "obs": (e, t + 1, buf.obs.shape[-1]),
         "ag": (e, t + 1, buf.ag.shape[-1]),
@@ -149,88 +144,92 @@ def add_episodes(buf: ReplayBuffer, obs: jax.Array, ag: jax.Array, goal: jax.Arr
         if tuple(got[name].shape) != shape:
             raise ValueError(f"add_episodes: {name} shape {tuple(got[name].shape)}, "
                              f"expected {shape}")
-    if e > c:
-        raise ValueError(f"add_episodes: E={e} episodes exceed capacity {c}")
-    idx = (buf.ptr + jnp.arange(e, dtype=jnp.int32)) % c
+    n = buf.capacity
     start = jnp.clip(jnp.asarray(start, jnp.int32), 0, t)
     end = jnp.clip(jnp.asarray(end, jnp.int32), start, t)
+    steps = jnp.arange(t, dtype=jnp.int32)[None]
+    keep = ((steps >= start[:, None]) & (steps < end[:, None])).reshape(-1)  # [E·T]
+    rank = jnp.cumsum(keep.astype(jnp.int32)) - 1
+    total = jnp.sum(keep.astype(jnp.int32))
+    # Only the newest N of this call fit; an index of N is out of range and dropped.
+    keep = keep & (rank >= total - n)
+    slot = jnp.where(keep, (buf.ptr + rank) % n, n)
+
+    def put(dst, src):
+        return dst.at[slot].set(src.reshape((e * t,) + src.shape[2:]).astype(dst.dtype),
+                                mode="drop")
+
+    remaining = (end[:, None] - 1 - steps).reshape(-1)
     return buf.replace(
-        obs=buf.obs.at[idx].set(obs.astype(buf.obs.dtype)),
-        ag=buf.ag.at[idx].set(ag.astype(buf.ag.dtype)),
-        goal=buf.goal.at[idx].set(goal.astype(buf.goal.dtype)),
-        action=buf.action.at[idx].set(action.astype(buf.action.dtype)),
-        start=buf.start.at[idx].set(start),
-        end=buf.end.at[idx].set(end),
-        ptr=((buf.ptr + e) % c).astype(jnp.int32),
-        size=jnp.minimum(buf.size + e, c).astype(jnp.int32),
+        obs=put(buf.obs, obs[:, :-1]),
+        next_obs=put(buf.next_obs, obs[:, 1:]),
+        ag=put(buf.ag, ag[:, :-1]),
+        next_ag=put(buf.next_ag, ag[:, 1:]),
+        goal=put(buf.goal, goal),
+        action=put(buf.action, action),
+        remaining=buf.remaining.at[slot].set(remaining, mode="drop"),
+        ptr=((buf.ptr + total) % n).astype(jnp.int32),
+        size=jnp.minimum(buf.size + total, n).astype(jnp.int32),
     )
 
 
 def num_transitions(buf: ReplayBuffer) -> jax.Array:
-    """Valid transitions stored: [] int32."""
-    return jnp.sum(jnp.maximum(buf.end - buf.start, 0))
+    """Transitions stored: [] int32."""
+    return buf.size
 
 
-def _draw(buf: ReplayBuffer, rng: jax.Array, n: int):
-    """(episode [n], t [n], total []): uniform over valid transitions (0s when empty)."""
-    counts = jnp.maximum(buf.end - buf.start, 0)
-    cum = jnp.cumsum(counts)
-    total = cum[-1]
-    u = jax.random.randint(rng, (n,), 0, jnp.maximum(total, 1), dtype=jnp.int32)
-    ep = jnp.minimum(jnp.searchsorted(cum, u, side="right"), buf.capacity - 1).astype(jnp.int32)
-    t = buf.start[ep] + (u - (cum[ep] - counts[ep]))
-    return ep, jnp.clip(t, 0, buf.horizon - 1), total
+def _draw(buf: ReplayBuffer, rng: jax.Array, n: int) -> jax.Array:
+    """n slots uniform over the stored transitions (slot 0 when empty): [n] int32."""
+    return jax.random.randint(rng, (n,), 0, jnp.maximum(buf.size, 1), dtype=jnp.int32)
 
 
 def sample_achieved(buf: ReplayBuffer, rng: jax.Array, n: int) -> jax.Array:
-    """n achieved goals ag[t] of valid transitions, uniform over them: [n, G] (zeros if empty)."""
-    ep, t, _ = _draw(buf, rng, n)
-    return buf.ag[ep, t]
+    """n achieved goals ag of stored transitions, uniform over them: [n, G] (zeros if empty)."""
+    return buf.ag[_draw(buf, rng, n)]
 
 
 def sample(buf: ReplayBuffer, rng: jax.Array, batch_size: int, future_p: float = 0.8, *,
            success_radius: float) -> Sample:
-    """B transitions uniform over the valid ones, HER-relabelled ('future', prob future_p).
+    """B transitions uniform over the stored ones, HER-relabelled ('future', prob future_p).
 
     batch_size: static B; future_p, success_radius: floats or traced scalars. -> Sample [B].
     """
     if batch_size < 1:
         raise ValueError(f"batch_size={batch_size} must be >= 1")
-    t_max = buf.horizon
     k_idx, k_fut, k_rel = jax.random.split(rng, 3)
-    ep, t, total = _draw(buf, k_idx, batch_size)
-    end = jnp.maximum(buf.end[ep], t + 1)
-    t_fut = jax.random.randint(k_fut, (batch_size,), t + 1, end + 1, dtype=jnp.int32)
-    t_fut = jnp.minimum(t_fut, t_max)
+    idx = _draw(buf, k_idx, batch_size)
+    left = buf.remaining[idx]
+    # 1 + ⌊u·left⌋ is uniform on {1, …, left}; 0 for a segment's last transition.
+    u = jax.random.uniform(k_fut, (batch_size,))
+    ahead = jnp.where(left > 0, 1 + jnp.minimum((u * left).astype(jnp.int32), left - 1), 0)
     relabel = jax.random.uniform(k_rel, (batch_size,)) < future_p
-
-    next_ag = buf.ag[ep, t + 1]
-    goal = jnp.where(relabel[:, None], buf.ag[ep, t_fut], buf.goal[ep, t])
+    ahead = jnp.where(relabel, ahead, 0)
+    next_ag = buf.next_ag[idx]
+    goal = jnp.where(relabel[:, None], buf.next_ag[(idx + ahead) % buf.capacity], buf.goal[idx])
     success = (jnp.linalg.norm(next_ag - goal, axis=-1) <= success_radius).astype(jnp.float32)
     return Sample(
-        obs=buf.obs[ep, t],
-        next_obs=buf.obs[ep, t + 1],
-        ag=buf.ag[ep, t],
+        obs=buf.obs[idx],
+        next_obs=buf.next_obs[idx],
+        ag=buf.ag[idx],
         next_ag=next_ag,
         goal=goal,
-        action=buf.action[ep, t],
+        action=buf.action[idx],
         success=success,
         done=success,
         relabelled=relabel,
-        episode=ep,
-        t=t,
-        goal_t=jnp.where(relabel, t_fut, t),
-        valid=jnp.broadcast_to(total > 0, (batch_size,)),
+        index=idx,
+        ahead=ahead,
+        valid=jnp.broadcast_to(buf.size > 0, (batch_size,)),
     )
 
 
 def sample_mixed(buf_a: ReplayBuffer, buf_b: ReplayBuffer, rng: jax.Array, batch_size: int,
                  frac_b: float = 0.2, future_p: float = 0.8, *,
                  success_radius: float) -> Sample:
-    """B rows: the last round(frac_b·B) from buf_b when it holds any valid transition, the rest
-    (or all, when b is empty) from buf_a. Static shapes: B rows are drawn from a and
-    round(frac_b·B) from b, then selected. frac_b: static float in [0, 1].
-    The two buffers must share O, G, A (their capacity and horizon may differ).
+    """B rows: the last round(frac_b·B) from buf_b once it holds at least that many
+    transitions, the rest (or all, before) from buf_a. Static shapes: B rows are drawn from a
+    and round(frac_b·B) from b, then selected. frac_b: static float in [0, 1].
+    The two buffers must share O, G, A (their capacities may differ).
     """
     if not 0.0 <= frac_b <= 1.0:
         raise ValueError(f"frac_b={frac_b} must be in [0, 1]")
@@ -244,7 +243,7 @@ def sample_mixed(buf_a: ReplayBuffer, buf_b: ReplayBuffer, rng: jax.Array, batch
     if n_b == 0:
         return sa
     sb = sample(buf_b, k_b, n_b, future_p, success_radius=success_radius)
-    use_b = sb.valid[0]
+    use_b = buf_b.size >= n_b
 
     def mix(xa, xb):
         tail = jnp.where(use_b, xb, xa[batch_size - n_b:])

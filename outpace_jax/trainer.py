@@ -81,15 +81,21 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
         lo, hi = max(before - first, 0), after - first
         return max(-(-hi // every) - (-(-lo // every)), 0)
 
-    cnml_first = config.cnml_first_step
-    n_cnml = crossings(config.cnml_every, cnml_first)
-    if before <= cnml_first < after:
-        n_cnml += config.cnml_first_epochs - 1
+    def learning(every: int) -> int:
+        """Multiples of `every` in [before, after) at or after the seed steps (reference:
+        f_φ and meta-NML train on `step % every == 0` once the seed steps are over)."""
+        lo = max(before, config.seed_steps)
+        return max(-(-after // every) - (-(-lo // every)), 0) if lo < after else 0
+
+    def once(step: int) -> int:
+        return int(before <= step < after)
+
+    n_cnml = learning(config.cnml_every) + once(config.cnml_first_step) * config.cnml_first_epochs
     return Schedule(
         random_actions=seeding,
         propose=round_index % config.goal_every_rounds == 0 and round_index > 0,
         sac_updates=0 if after <= config.seed_steps else int(round(config.utd * per_round)),
-        f_steps=crossings(config.f_every) * config.f_steps,
+        f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps,
         cnml_epochs=n_cnml,
         evaluate=crossings(config.eval_every) > 0,
     )
@@ -163,20 +169,18 @@ class Program:
         # f_φ sees scaled goals, so the raw-space target noise (SPEC) is scaled too.
         f_hp = potential.PotentialHParams(
             lr=hp.f_lr, lam=hp.lam, bound=hp.lipschitz_bound,
-            target_noise=hp.f_target_noise / float(np.mean(self._goal_width)))
-        T = self.T
-        main_eps = max(cfg.buffer_capacity // T, 1)
-        post_eps = max(cfg.post_capacity // T, 1)
-        bf_eps = max(cfg.bf_capacity // T, 1)
-        buf = functools.partial(replay.init, horizon=T, obs_size=self.O, goal_size=self.G,
+            target_noise=hp.f_target_noise / float(np.mean(self._goal_width)),
+            adam_eps=hp.f_adam_eps)
+        buf = functools.partial(replay.init, obs_size=self.O, goal_size=self.G,
                                 action_size=self.A)
         start = jax.vmap(env.reset)(jax.random.split(ks[4], cfg.num_goals))
         return TrainState(
             sac=sac.init(ks[0], self.sac_config, env.observation_size, self.A, sac_hp),
             potential=potential.init(ks[1], self.f_config, self.G, f_hp),
             cnml=cnml.init(ks[2], self.cnml_config, self.G).replace(meta_lr=hp.cnml_lr),
-            main=buf(main_eps), post=buf(post_eps), bf=buf(bf_eps),
-            pool=curriculum.pool_init(cfg.pool_trajectories, T, self.G),
+            main=buf(cfg.buffer_capacity), post=buf(cfg.post_capacity),
+            bf=buf(cfg.bf_capacity),
+            pool=curriculum.pool_init(cfg.pool_trajectories, self.T, self.G),
             outcomes=curriculum.outcome_examples(ks[3], env.final_goal, cfg.num_outcomes,
                                                  self.c.outcome_noise, cfg.outcome_noise_law),
             goals=start.info["achieved_goal"],
@@ -193,11 +197,14 @@ class Program:
         return cnml.MetaNMLData(pos=state.outcomes, neg=neg)
 
     def cnml_context(self, state: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Finetune pool for CNML prediction, balanced: G+ (label 1) and as many buffer
-        achieved goals (label 0). Returns (x [2n, G], y [2n])."""
-        n = state.outcomes.shape[0]
-        neg = replay.sample_achieved(state.main, rng, n)
-        x = jnp.concatenate([state.outcomes, neg], axis=0)
+        """Finetune pool for CNML prediction, fresh per call as in the reference: n G+ samples
+        with replacement (label 1) and n main-buffer achieved goals (label 0), n =
+        cnml_context_points. Returns (x [2n, G], y [2n])."""
+        n = self.config.cnml_context_points
+        k_pos, k_neg = jax.random.split(rng)
+        pos = state.outcomes[jax.random.randint(k_pos, (n,), 0, state.outcomes.shape[0])]
+        neg = replay.sample_achieved(state.main, k_neg, n)
+        x = jnp.concatenate([pos, neg], axis=0)
         y = jnp.concatenate([jnp.ones((n,), jnp.int32), jnp.zeros((n,), jnp.int32)])
         return x, y
 
@@ -219,7 +226,10 @@ class Program:
         p_all = self.p_cnml(state, jnp.concatenate([flat, goals_plus], axis=0), k2)
         p_cand, p_goals = p_all[: P * S], p_all[P * S:]
         start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
-        v = -potential.value(state.potential, self.scale_goal(start), self.scale_goal(flat))
+        scaled = self.scale_goal(flat)
+        v = -potential.value(state.potential, self.scale_goal(start), scaled)
+        if cfg.cost_form != "official":  # anchored at f(s, s): see TrainConfig.cost_form
+            v = v + potential.value(state.potential, scaled, scaled)
         cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
                                      form=cfg.cost_form,
                                      f_scale=self.c.max_dis * (1.0 - state.hp.gamma),
@@ -325,27 +335,39 @@ class Program:
         main/post-success batch with f_φ-shaped (or sparse) rewards."""
         cfg = self.config
         period = self.sac_config.period
+        n_post = int(round(cfg.post_frac * cfg.batch_size))
 
         def batch(st, key):
             s = replay.sample_mixed(st.main, st.post, key, cfg.batch_size, frac_b=cfg.post_frac,
                                     future_p=cfg.future_p, success_radius=self.env.success_radius)
-            return sac.Transition(
+            t = sac.Transition(
                 obs=self.policy_obs(s.obs, s.ag, s.goal),
                 action=s.action,
                 reward=self._rewards(st, s),
                 next_obs=self.policy_obs(s.next_obs, s.next_ag, s.goal),
                 done=s.success.astype(jnp.float32),
             )
+            return t, s.relabelled, st.post.size >= n_post
+
+        def frac(mask, where):
+            return jnp.sum(mask & where) / jnp.maximum(jnp.sum(where), 1)
 
         def body(st, key):
             k1, k2 = jax.random.split(key)
-            batches = jax.vmap(lambda k: batch(st, k))(jax.random.split(k1, period))
+            batches, relabelled, post_used = jax.vmap(lambda k: batch(st, k))(
+                jax.random.split(k1, period))
             new_sac, m = sac.update_block(st.sac, batches, k2)
-            # The rewards' range tells a critic that diverges on its own (|Q| ≫ max r / (1 − γ))
-            # from one fed positive rewards (f's fitting errors, or official-form statistics
-            # gone stale since the last f_φ block); session 5's Spiral critics grew to +1e8.
-            m = {**m, "reward_mean": jnp.mean(batches.reward),
-                 "reward_max": jnp.max(batches.reward)}
+            # What tells a critic that diverges on its own (|Q| far outside the band
+            # [r_min, r_max] / (1 − γ)) from one fed positive rewards, and where those come
+            # from: the main or post-success rows, relabelled goals or stored ones.
+            r = batches.reward
+            pos = r > 0
+            row = jnp.arange(cfg.batch_size)[None, :]
+            post_rows = (row >= cfg.batch_size - n_post) & post_used[:, None]
+            m = {**m, "reward_mean": jnp.mean(r), "reward_max": jnp.max(r),
+                 "reward_min": jnp.min(r), "pos_main": frac(pos, ~post_rows),
+                 "pos_post": frac(pos, post_rows), "pos_relabelled": frac(pos, relabelled),
+                 "pos_stored": frac(pos, ~relabelled)}
             return st.replace(sac=new_sac), m
 
         rng, key = jax.random.split(state.rng)
@@ -353,9 +375,15 @@ class Program:
         state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, steps))
         out = {f"sac/{k}": jnp.mean(v) for k, v in metrics.items()}
         out["sac/reward_max"] = jnp.max(metrics["reward_max"])
+        out["sac/reward_min"] = jnp.min(metrics["reward_min"])
+        horizon_scale = 1.0 / (1.0 - state.hp.gamma)
+        out["sac/q_band_low"] = out["sac/reward_min"] * horizon_scale
+        out["sac/q_band_high"] = out["sac/reward_max"] * horizon_scale
         return state, out
 
     def potential_block(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
+        """n f_φ steps on B_f, then the reward statistics from what those steps saw: f on each
+        step's target and policy states (n × 2 × f_batch values, as the reference)."""
         cfg = self.config
 
         def body(carry, key):
@@ -366,15 +394,15 @@ class Program:
             batch = potential.Batch(ag=self.scale_goal(s.ag), next_ag=self.scale_goal(s.next_ag),
                                     goal=self.scale_goal(s.goal))
             new_f, m = potential.train_step(st.potential, batch, k2)
-            return st.replace(potential=new_f), m
+            return st.replace(potential=new_f), (m, potential.batch_values(new_f, batch, k2))
 
-        rng, key, k_stats = jax.random.split(state.rng, 3)
-        state, metrics = jax.lax.scan(body, state.replace(rng=rng), jax.random.split(key, n))
-        s = replay.sample(state.bf, k_stats, cfg.f_batch * 4, future_p=cfg.future_p,
-                          success_radius=self.env.success_radius)
-        f = potential.refresh_stats(state.potential, self.scale_goal(s.next_ag),
-                                    self.scale_goal(s.goal))
-        return state.replace(potential=f), {f"f/{k}": jnp.mean(v) for k, v in metrics.items()}
+        rng, key = jax.random.split(state.rng)
+        state, (metrics, values) = jax.lax.scan(body, state.replace(rng=rng),
+                                                jax.random.split(key, n))
+        f = potential.refresh_stats(state.potential, values)
+        out = {f"f/{k}": jnp.mean(v) for k, v in metrics.items()}
+        out.update({"f/stat_max": f.stat_max, "f/stat_std": f.stat_std})
+        return state.replace(potential=f), out
 
     def cnml_train(self, state: TrainState, epochs: int = 1) -> tuple[TrainState, dict]:
         def body(carry, key):

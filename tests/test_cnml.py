@@ -62,12 +62,13 @@ def np_predict_loop(params, queries, cx, cy, idx, cfg):
     out = []
     for qi in range(queries.shape[0]):
         q = queries[qi] * s
-        xc = cx[idx[qi]] * s
-        wc = np.exp(-cfg.dist_scale * np.linalg.norm(xc - q[None, :], axis=1))
         logp = []
         for c in (0, 1):
+            ii = idx[qi, c]  # each label has its own context points
+            xc = cx[ii] * s
+            wc = np.exp(-cfg.dist_scale * np.linalg.norm(xc - q[None, :], axis=1))
             x = np.concatenate([q[None], xc])
-            y = np.concatenate([[c], cy[idx[qi]]]).astype(int)
+            y = np.concatenate([[c], cy[ii]]).astype(int)
             w = np.concatenate([[cfg.query_weight], wc])
             adapted = np_sgd(params, np_wce_grad(params, x, y, w), cfg.inner_lr)
             logp.append(np_log_softmax(np_forward(adapted, q[None])[1][-1])[0, c])
@@ -79,7 +80,7 @@ def np_predict_loop(params, queries, cx, cy, idx, cfg):
 # predict: fast == naive == loop
 
 
-def _problem(seed, hidden, n_pool=40, n_q=23, dim=2):
+def _problem(seed, hidden, n_pool=80, n_q=23, dim=2):
     rng = np.random.default_rng(seed)
     params = cnml.init_params(jax.random.PRNGKey(seed), cnml.CNMLConfig(hidden=hidden), dim)
     # Larger weights than init, so the one-step adaptation visibly moves p.
@@ -122,6 +123,19 @@ def test_fast_equals_naive_equals_loop(case):
     np.testing.assert_allclose(outs["fast", "dense"], outs["naive", "dense"], atol=1e-5)
     np.testing.assert_allclose(outs["fast", "gather"], outs["naive", "dense"], atol=1e-5)
     np.testing.assert_allclose(outs["fast", "fused"], outs["naive", "dense"], atol=1e-5)
+
+
+def test_context_indices_are_distinct_uniform_and_per_label():
+    from scipy.stats import chisquare
+    m, k, nq = 50, 20, 4000
+    idx = np.asarray(cnml.sample_context_indices(jax.random.PRNGKey(9), nq, m, k))
+    assert idx.shape == (nq, 2, k) and idx.min() >= 0 and idx.max() < m
+    rows = np.sort(idx.reshape(-1, k), axis=1)
+    assert (np.diff(rows, axis=1) > 0).all(), "an index repeats within one draw"
+    assert chisquare(np.bincount(idx.reshape(-1), minlength=m)).pvalue > 1e-3
+    assert np.mean(np.any(idx[:, 0] != idx[:, 1], axis=1)) > 0.99  # labels draw separately
+    with pytest.raises(ValueError, match="n_context"):
+        cnml.sample_context_indices(jax.random.PRNGKey(0), 3, 10, 11)
 
 
 def test_fast_equals_naive_random_sampling_and_shared_pool():
@@ -177,6 +191,9 @@ def test_predict_errors():
     with pytest.raises(ValueError, match="context_idx"):
         cnml.predict(params, jnp.asarray(q), (cx, cy), None, cfg,
                      context_idx=jnp.zeros((3, 5), jnp.int32))
+    with pytest.raises(ValueError, match="context_idx"):
+        cnml.predict(params, jnp.asarray(q), (cx, cy), None, cfg,
+                     context_idx=jnp.zeros((4, 3, 5), jnp.int32))
     with pytest.raises(ValueError, match="impl"):
         cnml.CNMLConfig(impl="slow")
     with pytest.raises(ValueError, match="hidden"):

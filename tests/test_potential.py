@@ -34,7 +34,7 @@ def test_loss_matches_hand_computation():
     k = jax.random.split(jax.random.PRNGKey(1), 4)
     batch = potential.Batch(*(jax.random.normal(k[i], (32, 2)) for i in range(3)))
     noise = jax.random.normal(k[3], (32, 2))
-    total, m = potential.loss(st, st.params, batch, noise)
+    total, m = potential.loss(st, st.params, batch, batch.goal + 0.3 * noise)
 
     ag, nxt, g = (np.asarray(x, np.float64) for x in (batch.ag, batch.next_ag, batch.goal))
     sg = g + 0.3 * np.asarray(noise, np.float64)
@@ -105,7 +105,7 @@ def test_rewards(trained):
                                f - fg, rtol=1e-5, atol=1e-5)
     off = st.replace(config=potential.PotentialConfig(activation=st.config.activation,
                                                       reward_form="official"))
-    off = potential.refresh_stats(off, batch.next_ag, batch.goal)
+    off = potential.refresh_stats(off, jnp.asarray(f))
     assert float(off.stat_max) == pytest.approx(f.max(), rel=1e-5)
     want = (f - (f.max() + 0.1)) / (2 * (f.std() + 0.1))
     np.testing.assert_allclose(np.asarray(potential.reward(off, batch.next_ag, batch.goal)),
@@ -119,6 +119,32 @@ def test_rewards(trained):
     near = np.abs(j - k) == 0
     far = np.abs(j - k) >= 5
     assert r[near].mean() > r[far].mean()
+
+
+def test_batch_values_are_f_on_the_steps_targets_and_policy_states():
+    """The reference's statistics sample: ensemble-mean f after the step, on that step's
+    target states (the same noise draw as the step) and on its policy states s."""
+    cfg = potential.PotentialConfig(ensemble=3, hidden=(8, 8), activation="tanh")
+    hp = potential.PotentialHParams(target_noise=0.3)
+    st = potential.init(jax.random.PRNGKey(0), cfg, 2, hp)
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    batch = potential.Batch(*(jax.random.normal(k[i], (16, 2)) for i in range(3)))
+    new, _ = potential.train_step(st, batch, k[3])
+    vals = np.asarray(potential.batch_values(new, batch, k[3]), np.float64)
+    g = np.asarray(batch.goal, np.float64)
+    # the step's target states, recovered from its own loss: f_target is their mean value
+    _, m = potential.loss(st, st.params, batch, batch.goal + 0.3 * jax.random.normal(
+        k[3], (16, 2)))
+    sg = g + 0.3 * np.asarray(jax.random.normal(k[3], (16, 2)), np.float64)
+    mean_f = lambda a: np.mean([_np_member(new.params, j, np.concatenate([a, g], -1), np.tanh)
+                                for j in range(3)], axis=0)
+    np.testing.assert_allclose(vals[:16], mean_f(sg), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(vals[16:], mean_f(np.asarray(batch.ag, np.float64)),
+                               rtol=1e-4, atol=1e-5)
+    before = np.mean([_np_member(st.params, j, np.concatenate([sg, g], -1), np.tanh)
+                      for j in range(3)], axis=0)
+    assert float(m["f_target"]) == pytest.approx(before.mean(), rel=1e-4, abs=1e-5)
+    assert np.max(np.abs(before - vals[:16])) > 1e-6  # the step moved f: "after" is checked
 
 
 def test_vmap_over_hparams_equals_loop():

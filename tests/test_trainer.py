@@ -12,7 +12,8 @@ from outpace_jax.config import TrainConfig, resolve
 from outpace_jax.trainer import Program, Runner, make_env, schedule
 
 TINY = TrainConfig(
-    env="PointUMaze", num_envs=4, num_goals=4, pool_trajectories=8, seed_steps=400,
+    env="PointUMaze", num_envs=4, num_goals=4, goal_every_rounds=1, pool_trajectories=8,
+    seed_steps=400,
     utd=0.04, batch_size=32, sac_hidden=(32, 32), buffer_capacity=4000, post_capacity=2000,
     bf_capacity=2000, f_hidden=(16,), f_ensemble=2, f_batch=32, f_every=400, f_steps=2,
     cnml_hidden=(32,), cnml_points=16, cnml_outer_points=32, cnml_every=800,
@@ -22,31 +23,35 @@ TINY = TrainConfig(
 
 
 def naive_counts(config, n_rounds):
-    """Per-step loop over the reference schedule."""
+    """Per-step loop over the reference schedule: at step t, the first f_φ block and the
+    first meta-NML epochs at seed_steps // 2; from the seed steps on, a block when
+    t % f_every == 0 and an epoch when t % cnml_every == 0."""
     c = resolve(config)
     per = c.num_envs * 100
     out = []
     for r in range(n_rounds):
-        steps = range(r * per, (r + 1) * per)
-        f = sum(1 for t in steps if t % c.f_every == 0) * c.f_steps
-        cn = sum(1 for t in steps if t >= c.cnml_first_step
-                 and (t - c.cnml_first_step) % c.cnml_every == 0)
-        cn += (c.cnml_first_epochs - 1) if c.cnml_first_step in steps else 0
-        ev = any(t % c.eval_every == 0 for t in steps)
-        out.append((f, cn, ev))
+        f = cn = 0
+        for t in range(r * per, (r + 1) * per):
+            f += (t == c.seed_steps // 2) + (t >= c.seed_steps and t % c.f_every == 0)
+            cn += ((t == c.seed_steps // 2) * c.cnml_first_epochs
+                   + (t >= c.seed_steps and t % c.cnml_every == 0))
+        ev = any(t % c.eval_every == 0 for t in range(r * per, (r + 1) * per))
+        out.append((f * c.f_steps, cn, ev))
     return out
 
 
-@pytest.mark.parametrize("num_envs", [20, 7])
+@pytest.mark.parametrize("num_envs", [20, 7, 1])
 def test_schedule_matches_per_step_loop(num_envs):
     config = TrainConfig(num_envs=num_envs)
-    want = naive_counts(config, 40)
+    n = 40 * 20 // num_envs
+    want = naive_counts(config, n)
     got = [(s.f_steps, s.cnml_epochs, s.evaluate) for s in
-           (schedule(config, r) for r in range(40))]
+           (schedule(config, r) for r in range(n))]
     assert got == want
+    assert sum(w[1] for w in want) > 3 and sum(w[0] for w in want) > 10
     first = schedule(config, 0)
     assert first.random_actions and first.sac_updates == 0 and not first.propose
-    later = schedule(config, 5)
+    later = schedule(config, 2000 // num_envs + 1)
     assert not later.random_actions and later.sac_updates == num_envs * 100
 
 
