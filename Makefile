@@ -1,6 +1,7 @@
-# Every target that runs code first creates (or reuses) .venv and installs the project into it.
+# Every target that runs code first creates (or reuses) $(VENV) and installs the project into
+# it, with the exact versions of constraints.txt (pyproject.toml declares the ranges).
 PY      ?= python3.11
-VENV    := .venv
+VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/build/jax_cache
@@ -8,11 +9,14 @@ export MPLBACKEND := Agg
 
 .PHONY: train test test-slow bench lint clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[dev]"
 	touch $(STAMP)
+
+.PHONY: install
+install: $(STAMP)
 
 train: $(STAMP)
 	$(BIN)/python -m experiments.train --demo
