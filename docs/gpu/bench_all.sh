@@ -1,10 +1,16 @@
 #!/bin/bash
-# One GPU call (about 510 s; device tool, carry [".whl"]): every benchmark with a bar, most
-# important first, each under its own time limit, profiles printed. The device tool returns at
-# most 8 files, so every log goes to $OUT/bench.log and the CSVs are re-packed into $OUT/csv.tgz
-# after each step (a step killed at its limit loses nothing written before it).
-source .whl/install.sh
-P=/tmp/prof R=/tmp/res
+# Every benchmark with a bar on one GPU (about 510 s), most important first, each under its own
+# time limit, profiles printed. From the repository root, with the package installed for the GPU
+# (README, "GPU"):  bash docs/gpu/bench_all.sh
+# Output: $OUT/bench.log (all output, default OUT=runs/gpu) and $OUT/csv.tgz, re-packed after
+# each step (a step killed at its limit loses nothing written before it). Profiles and CSVs are
+# written under $WORK (default: a fresh temporary directory).
+# Output of a run on one H200: docs/gpu/logs/h200_bench_all.log.
+OUT="${OUT:-runs/gpu}"
+mkdir -p "$OUT"
+[ -f .whl/install.sh ] && source .whl/install.sh  # optional: locally staged wheels
+WORK="${WORK:-$(mktemp -d)}"
+P=$WORK/prof R=$WORK/res
 mkdir -p $R
 run() {  # name timeout_s command...
   local name=$1 t=$2; shift 2
@@ -28,7 +34,7 @@ run envs_ant_sawyer 75 python -m experiments.bench_envs --envs AntUMaze,SawyerPe
 run matching_unroll 40 python -m experiments.bench_matching --sizes 200x2000 --vmap 32 \
   --repeats 10 --methods auction --opts '{"auction": {"sparse": 0, "unroll": 4}}' \
   --csv "$R/matching_unroll.csv"
-# the solver setting before session 4 (4 / 8), next to the default row above
+# the previous solver setting (4 / 8), next to the default row above
 run envs_point_iter4 30 python -m experiments.bench_envs --envs PointUMaze --batch 131072 --steps 500 \
   --set solver_iterations=4 --set ls_iterations=8 --csv "$R/envs_point_iter4.csv"
 # Each lax.while_loop trip costs a device-to-host copy of its predicate; CUDA-graph conditional

@@ -1,15 +1,14 @@
-# Source on the GPU machine from the repo root: MuJoCo Warp (warp-lang 1.18.0, the version
-# mujoco-mjx 3.17.0 pins) in two calls. Its wheel is 149 MB, over the device tool's 64 MiB
-# carry, so it travels as a zstd tarball (warp-clang.so, examples and tests left out: the CPU
-# JIT is not needed on the GPU) split in two parts, one per call; both calls land on the same
-# warm machine, which keeps /tmp between calls. Made here with
-#   tar cf - warp warp_lang-1.18.0.dist-info | zstd -19 --long=27 -o w.tar.zst; split -n 2 w.tar.zst part.
-# (76 MB) and carried as .wpa/part.aa in the first call and .wpb/part.ab in the second, beside
-# .wx in the first: the wheels the env benchmarks need (brax, mujoco, mujoco-mjx, tyro …; the
-# image has jax and the rest). The GPU image has no zstd: .wpb also carries this machine's
-# /usr/bin/zstd with its liblzma.so.5 and liblz4.so.1 (both x86-64). The first call can run
-# anything else; the second must follow within the machine's 30 s idle time (session 6: after
-# a 40 s gap the machine was taken back, and the first part with it).
+# Optional, for a GPU machine without a package index (not needed where pip can install the
+# `warp` extra). Source from the repository root: installs warp-lang 1.18.0 (the version
+# mujoco-mjx 3.17.0 pins) and other wheels from local copies into /tmp/site and puts it on
+# PYTHONPATH. Expected beside the repository root:
+#   .wx/*.whl             wheels to install (e.g. brax, mujoco, mujoco-mjx, tyro)
+#   .wpa/part.aa, .wpb/part.ab
+#                         the two halves of a zstd tarball of the warp-lang wheel's contents
+#                         (76 MB without warp-clang.so, examples and tests), made with
+#     tar cf - warp warp_lang-1.18.0.dist-info | zstd -19 --long=27 -o w.tar.zst; split -n 2 w.tar.zst part.
+#   .wpa/zstd or .wpb/zstd (optional) a zstd binary with its libraries, where the machine has none.
+# The halves may arrive in two steps: the tarball is unpacked once both are in /tmp/wparts.
 mkdir -p /tmp/site /tmp/wparts
 for d in .wpa .wpb; do
   [ -x "$d/zstd" ] && export PATH=$PWD/$d:$PATH LD_LIBRARY_PATH=$PWD/$d:${LD_LIBRARY_PATH:-}
