@@ -1,0 +1,57 @@
+#!/bin/bash
+# The point-maze reproduction on one GPU, from the repository root:
+#   bash docs/gpu/maze_repro.sh
+# RUNS lists ENV:PRESET:ENV_STEPS; each is one sweep program of SEEDS seeds (default 5) at the
+# reference's update ratio (one SAC update per env step, one episode per round), evaluated every
+# 2,000 env steps on 10 episodes at the final goal. The programs run side by side on the card
+# (an equal share of 90% of its memory each), time-boxed to what is left of END seconds (default
+# 560). A program that runs out of time leaves a checkpoint in $WORK/<env>-<preset> (default
+# WORK=runs/maze_repro) and the next invocation with the same WORK resumes it; finished ones are
+# skipped (DONE marker). EXTRA is passed on to every sweep.
+# Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
+# member's metrics, config and the summaries, re-packed every 20 s.
+# A main buffer of 1M transitions holds a whole run of up to 1M steps, so it changes nothing
+# against the preset's 3M but saves memory and checkpoint time. The meta-NML outer set is 255
+# points per class (the reference: 1,023), which makes each epoch about 4x cheaper.
+OUT="${OUT:-runs/gpu}"
+WORK="${WORK:-runs/maze_repro}"
+mkdir -p "$OUT" "$WORK"
+[ -f .whl/install.sh ] && source .whl/install.sh  # optional: locally staged wheels
+END=${END:-560}
+RUNS=${RUNS:-"PointUMaze:official:100000 PointNMaze:official:250000 PointSpiralMaze:official:600000"}
+todo=()
+for run in $RUNS; do
+  IFS=: read -r env preset steps <<< "$run"
+  [ -f "$WORK/$env-$preset/DONE" ] || todo+=("$run")
+done
+[ ${#todo[@]} -gt 0 ] || { echo "nothing left to run in $WORK"; exit 0; }
+FRAC=$(python3 -c "print(round(0.9 / ${#todo[@]}, 2))")
+nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
+LIMIT=$((END - SECONDS - 70))
+echo "${#todo[@]} programs, sweep time limit ${LIMIT} s"
+sync_out() {
+  (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
+    -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
+}
+for run in "${todo[@]}"; do
+  IFS=: read -r env preset steps <<< "$run"
+  dir="$WORK/$env-$preset"
+  if compgen -G "$dir/checkpoints/*" > /dev/null; then
+    where="--resume $dir"
+  else
+    where="--out $dir"
+  fi
+  (XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
+     --env "$env" --preset "$preset" --seeds "${SEEDS:-5}" --total-env-steps "$steps" \
+     --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
+     --checkpoint-every 100000000 --time-limit-s "$LIMIT" $where ${EXTRA:-} \
+     >> "$OUT/$env-$preset.log" 2>&1
+   grep -q "time limit" <(tail -c 4000 "$OUT/$env-$preset.log") || touch "$dir/DONE") &
+done
+while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
+wait
+sync_out
+for run in "${todo[@]}"; do
+  IFS=: read -r env preset steps <<< "$run"
+  echo "== $env $preset"; tr '\r' '\n' < "$OUT/$env-$preset.log" | grep -v "warp" | tail -n 9
+done
