@@ -414,7 +414,9 @@ def test_nan_action_replaced_and_counted(ro):
     np.testing.assert_array_equal(s_zero.metrics["nan_actions"], 0.0)
 
 
-def test_actions_are_clipped_to_the_box(ro):
+def test_actions_are_clipped_to_the_policy_range(ro):
+    """The reference applies the policy's output (clamped to [−1, 1]) unclipped: the turn
+    reaches ±1 rad, beyond the ±0.25 action box that only shapes random warm-up actions."""
     name = "PointUMaze"
     env = ro.env(name)
     args, _ = ro.main(name)
@@ -422,10 +424,23 @@ def test_actions_are_clipped_to_the_box(ro):
     scripted = jnp.zeros(E, bool)
     run = ro.fn(name)
     big = 5.0 * actions
-    clipped = jnp.clip(big, env.action_low[None, None], env.action_high[None, None])
+    clipped = jnp.clip(big, -1.0, 1.0)
+    in_box = jnp.clip(big, env.action_low[None, None], env.action_high[None, None])
     _, ag1, _, _ = jax.device_get(run(key, goals, big, scripted, wps))
     _, ag2, _, _ = jax.device_get(run(key, goals, clipped, scripted, wps))
+    _, ag3, _, _ = jax.device_get(run(key, goals, in_box, scripted, wps))
     np.testing.assert_array_equal(ag1, ag2)
+    assert np.max(np.abs(ag1 - ag3)) > 0.5  # turns past ±0.25 take effect
+    assert env.spec.clip_low == (-1.0, -1.0) and env.spec.clip_high == (1.0, 1.0)
+    # one step from rest: θ₁ = θ₀ + 1 for a1 = 1 (closed form), not θ₀ + 0.25
+    s0 = env.reset_with_goal(jax.random.PRNGKey(0), env.final_goal)
+    s1 = env.step(s0, jnp.array([0.0, 1.0]))
+    theta0 = float(s0.pipeline_state.qpos[2])
+    assert float(s1.pipeline_state.qpos[2]) == pytest.approx(theta0 + 1.0, abs=0.05)
+    narrow = envs_mjx.make(name, turn_clip=0.25)
+    t1 = narrow.step(narrow.reset_with_goal(jax.random.PRNGKey(0), env.final_goal),
+                     jnp.array([0.0, 1.0]))
+    assert float(t1.pipeline_state.qpos[2]) == pytest.approx(theta0 + 0.25, abs=0.05)
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -62,7 +62,8 @@ def test_transitions_are_stored_in_order(filled):
     got = [(int(i), int(t)) for i, t in np.asarray(filled.obs[:n, :2])]
     assert got == cells
     np.testing.assert_array_equal(np.asarray(filled.next_obs[:n, 1]), [t + 1 for _, t in cells])
-    np.testing.assert_array_equal(np.asarray(filled.next_ag[:n]), np.asarray(filled.next_obs[:n, :2]))
+    np.testing.assert_array_equal(np.asarray(filled.next_ag[:n]),
+                                  np.asarray(filled.next_obs[:n, :2]))
     ends = {i: b for i, (_, b) in zip(IDS, RANGES, strict=True)}
     np.testing.assert_array_equal(np.asarray(filled.remaining[:n]),
                                   [ends[i] - 1 - t for i, t in cells])
