@@ -41,6 +41,12 @@ class EnvConstants:
     f_target_noise: float
     cnml_input_scale: float
     cnml_first_step: int
+    # Which goal coordinates the per-episode and post-success noise moves (1) or keeps (0),
+    # and the box per-episode goals are clipped to (None: the env's goal bounds). The reference
+    # keeps a push goal on the table: no z-noise, z clipped to [0.0147, 0.0148]; pick&place
+    # goals are not clipped.
+    noise_axes: tuple[float, ...] = ()  # empty: every coordinate
+    goal_clip: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
 
 _MAZE = dict(
@@ -66,8 +72,10 @@ ENV_CONSTANTS: dict[str, EnvConstants] = {
                                 "candidate_stride": 6, "cnml_first_step": 2000},
                              bf_capacity=50_000, max_dis=8.1, pos_center=(4.0, 4.0),
                              pos_width=(6.0, 6.0)),
-    "SawyerPegPush": EnvConstants(**_SAWYER, L=2.0, max_dis=0.79),
-    "SawyerPegPickPlace": EnvConstants(**_SAWYER, L=0.02, max_dis=0.81),
+    "SawyerPegPush": EnvConstants(**_SAWYER, L=2.0, max_dis=0.79, noise_axes=(1.0, 1.0, 0.0),
+                                  goal_clip=((-0.6, 0.2, 0.0147), (0.6, 1.0, 0.0148))),
+    "SawyerPegPickPlace": EnvConstants(**_SAWYER, L=0.02, max_dis=0.81,
+                                       goal_clip=((-math.inf,) * 3, (math.inf,) * 3)),
 }
 
 

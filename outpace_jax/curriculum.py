@@ -143,14 +143,16 @@ def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: 
 def episode_goals(rng: jax.Array, goals: jax.Array, n: int, noise: jax.Array,
                   low: jax.Array, high: jax.Array, start_ag: jax.Array, radius: float,
                   tries: int = 10) -> jax.Array:
-    """Per-episode goals [n, G]: a random curriculum goal + N(0, noise²), clipped to the goal
-    bounds, redrawn up to `tries` times while already satisfied at the start start_ag [n, G]."""
+    """Per-episode goals [n, G]: a random curriculum goal + N(0, noise²) (noise [] or per
+    coordinate [G]), clipped to [low, high] [G], redrawn up to `tries` times while already
+    satisfied at the start start_ag [n, G]."""
     g = goals.shape[-1]
+    scale = jnp.broadcast_to(noise, (g,))[None]
 
     def draw(key):
         k1, k2 = jax.random.split(key)
         pick = goals[jax.random.randint(k1, (n,), 0, goals.shape[0])]
-        return jnp.clip(pick + noise * jax.random.normal(k2, (n, g)), low[None], high[None])
+        return jnp.clip(pick + scale * jax.random.normal(k2, (n, g)), low[None], high[None])
 
     def body(carry, key):
         out = carry
@@ -163,18 +165,20 @@ def episode_goals(rng: jax.Array, goals: jax.Array, n: int, noise: jax.Array,
     return out
 
 
-def explore_goals(rng: jax.Array, ag: jax.Array, p_fn, radius: float, n_candidates: int,
-                  low: jax.Array, high: jax.Array, use_p: jax.Array) -> jax.Array:
+def explore_goals(rng: jax.Array, ag: jax.Array, p_fn, radius: float | jax.Array,
+                  n_candidates: int, low: jax.Array, high: jax.Array, use_p: jax.Array
+                  ) -> jax.Array:
     """Post-success goals (Alg. 1 line 9) for a batch: ag [E, G] → goals [E, G].
 
-    `n_candidates` points ag + U(±radius) (clipped to bounds); when `use_p`, keep those with
-    p ≥ 0.4 (threshold lowered by 0.02 until one qualifies) and sample with softmax(p/0.1);
-    otherwise uniformly. p_fn: [Q, G] → [Q].
+    `n_candidates` points ag + U(±radius) (radius [] or per coordinate [G]; clipped to bounds);
+    when `use_p`, keep those with p ≥ 0.4 (threshold lowered by 0.02 until one qualifies) and
+    sample with softmax(p/0.1); otherwise uniformly. p_fn: [Q, G] → [Q].
     """
     e, g = ag.shape
     k1, k2 = jax.random.split(rng)
-    cand = ag[:, None, :] + jax.random.uniform(
-        k1, (e, n_candidates, g), minval=-radius, maxval=radius)
+    r = jnp.broadcast_to(jnp.asarray(radius, jnp.float32), (g,))[None, None]
+    cand = ag[:, None, :] + r * jax.random.uniform(k1, (e, n_candidates, g), minval=-1.0,
+                                                   maxval=1.0)
     cand = jnp.clip(cand, low[None, None], high[None, None])
     p = p_fn(cand.reshape(e * n_candidates, g)).reshape(e, n_candidates)
     pmax = jnp.max(p, axis=-1, keepdims=True)

@@ -145,6 +145,9 @@ class Program:
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
             second_order=config.cnml_second_order, n_outer=config.cnml_outer_points)
         self.candidate_stride = config.candidate_stride
+        self._noise_axes = np.asarray(self.c.noise_axes or (1.0,) * self.G, np.float32)
+        clip = self.c.goal_clip or (env.spec.goal_low, env.spec.goal_high)
+        self._goal_clip = tuple(np.asarray(b, np.float32) for b in clip)
 
     # ---- scaling ----------------------------------------------------------------------------
     def scale_obs(self, obs: jax.Array) -> jax.Array:
@@ -249,8 +252,9 @@ class Program:
         rng, k_reset, k_goal, k_roll = jax.random.split(state.rng, 4)
         es = jax.vmap(env.reset)(jax.random.split(k_reset, E))
         ag0 = es.info["achieved_goal"]
-        goals = curriculum.episode_goals(k_goal, state.goals, E, state.hp.goal_noise,
-                                         env.goal_low, env.goal_high, ag0, env.success_radius)
+        goals = curriculum.episode_goals(k_goal, state.goals, E,
+                                         state.hp.goal_noise * self._noise_axes,
+                                         *self._goal_clip, ag0, env.success_radius)
         es = jax.vmap(env.with_goal)(es, goals)
         use_p = (state.env_steps >= cfg.explore_filter_step) & (state.cnml_epochs > 0)
         ctx_key, k_roll = jax.random.split(k_roll)
@@ -282,7 +286,7 @@ class Program:
             def new_goals(_):
                 return curriculum.explore_goals(
                     k_exp, nxt.info["achieved_goal"], lambda q: p_fn(q, k_p),
-                    self.c.explore_radius, cfg.explore_candidates, env.goal_low,
+                    self.c.explore_radius * self._noise_axes, cfg.explore_candidates, env.goal_low,
                     env.goal_high, use_p)
 
             fresh = jax.lax.cond(jnp.any(switch), new_goals, lambda _: nxt.info["goal"], None)

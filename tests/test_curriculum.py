@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import linear_sum_assignment
+from scipy.stats import kstest
 
 from outpace_jax import curriculum
 
@@ -105,6 +106,24 @@ def test_episode_goals_redraws_satisfied_and_clips():
     assert bool(jnp.all((g >= low[None]) & (g <= high[None])))
 
 
+def test_episode_goals_per_coordinate_noise_and_push_table_clip():
+    """A push goal stays on the table (reference): no z-noise, z clipped to [0.0147, 0.0148];
+    x and y get N(0, 0.05²)."""
+    from outpace_jax.config import ENV_CONSTANTS
+
+    c = ENV_CONSTANTS["SawyerPegPush"]
+    goals = jnp.array([[0.1, 0.6, 0.3]])  # z above the table: clipped back onto it
+    noise = jnp.float32(c.goal_noise) * jnp.asarray(c.noise_axes, jnp.float32)
+    low, high = (jnp.asarray(b, jnp.float32) for b in c.goal_clip)
+    g = np.asarray(curriculum.episode_goals(jax.random.PRNGKey(5), goals, 4000, noise, low,
+                                            high, jnp.full((4000, 3), 9.0), 0.05))
+    assert np.all((g[:, 2] >= 0.0147 - 1e-7) & (g[:, 2] <= 0.0148 + 1e-7))
+    for axis in (0, 1):
+        assert kstest((g[:, axis] - goals[0, axis]) / 0.05, "norm").pvalue > 1e-3
+    pick = ENV_CONSTANTS["SawyerPegPickPlace"]
+    assert pick.goal_clip[0] == (-np.inf,) * 3 and not pick.noise_axes
+
+
 def test_explore_goals_threshold_and_softmax():
     ag = jnp.zeros((2000, 1))
     low, high = jnp.array([-10.0]), jnp.array([10.0])
@@ -121,3 +140,9 @@ def test_explore_goals_threshold_and_softmax():
                                          jnp.asarray(False))
     assert abs(float(jnp.mean(g_uniform))) < 0.15
     assert bool(jnp.all(jnp.abs(g_uniform) <= 2.5))
+    # a per-coordinate radius of 0 keeps that coordinate (the push's z)
+    ag2 = jnp.zeros((500, 2))
+    g2 = curriculum.explore_goals(jax.random.PRNGKey(1), ag2, lambda q: q[:, 0] * 0 + 0.5,
+                                  jnp.array([0.1, 0.0]), 10, jnp.array([-1.0, -1.0]),
+                                  jnp.array([1.0, 1.0]), jnp.asarray(False))
+    assert float(jnp.max(jnp.abs(g2[:, 1]))) == 0.0 and float(jnp.max(jnp.abs(g2[:, 0]))) > 0.09
