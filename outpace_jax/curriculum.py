@@ -55,11 +55,15 @@ def pool_init(size: int, horizon: int, goal_size: int) -> TrajectoryPool:
     )
 
 
-def pool_add(pool: TrajectoryPool, ag: jax.Array, threshold: float) -> TrajectoryPool:
+def pool_add(pool: TrajectoryPool, ag: jax.Array, threshold: float,
+             keep: jax.Array | None = None) -> TrajectoryPool:
     """Insert the trajectories ag [E, T+1, G] whose ‖ag_0 − ag_T‖ > threshold (reference
-    candidates: only those that moved), oldest overwritten first."""
+    candidates: only those that moved) and, if given, keep [E] is True, oldest overwritten
+    first."""
     size = pool.valid.shape[0]
     moved = jnp.linalg.norm(ag[:, -1] - ag[:, 0], axis=-1) > threshold
+    if keep is not None:
+        moved = moved & keep
     offset = jnp.cumsum(moved.astype(jnp.int32)) - 1
     # Several of a batch may wrap onto one slot when E > P: keep only the newest of them.
     keep = moved & (offset >= jnp.sum(moved) - size)

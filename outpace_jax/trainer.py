@@ -265,8 +265,9 @@ class Program:
         def p_fn(q, key):
             return cnml.predict(state.cnml.params, q, context, key, self.cnml_config)
 
-        def step(carry, key):
+        def step(carry, xs):
             es, reached, since, first = carry
+            key, t = xs
             k_act, k_exp, k_p = jax.random.split(key, 3)
             raw = es.obs[:, : self.O]
             ag = es.info["achieved_goal"]
@@ -278,7 +279,11 @@ class Program:
                 a = sac.act(state.sac, self.scale_obs(es.obs), k_act, False)
             nxt = jax.vmap(env.step)(es, a)
             succ = nxt.info["success"] > 0
-            first = jnp.where(succ & ~reached & (first < 0), nxt.info["steps"] - 1, first)
+            first = jnp.where(succ & ~reached & (first < 0), t, first)
+            # A NaN-recovery reset inside the episode (the Ant's guard) is a jump that no
+            # transition may bridge: the buffers and the pool read a trajectory as continuous.
+            jumped = (nxt.metrics["nan_physics"] > es.metrics["nan_physics"]
+                      if "nan_physics" in es.metrics else jnp.zeros((E,), bool))
             reached = reached | succ
             since = since + 1
             switch = reached & (succ | (since >= cfg.explore_every))
@@ -293,25 +298,30 @@ class Program:
             new_goal = jnp.where(switch[:, None], fresh, nxt.info["goal"])
             nxt = jax.vmap(env.with_goal)(nxt, new_goal)
             since = jnp.where(switch, 0, since)
-            rec = (raw, ag, goal, a)
+            rec = (raw, ag, goal, a, jumped)
             return (nxt, reached, since, first), rec
 
         init = (es, jnp.zeros((E,), bool), jnp.zeros((E,), jnp.int32),
                 jnp.full((E,), -1, jnp.int32))
-        (es, reached, _, first), (raw, ag, goal, act) = jax.lax.scan(
-            step, init, jax.random.split(k_roll, T))
+        (es, reached, _, first), (raw, ag, goal, act, jumped) = jax.lax.scan(
+            step, init, (jax.random.split(k_roll, T), jnp.arange(T, dtype=jnp.int32)))
         # [T, E, ...] → [E, T, ...], final state appended to obs and ag.
         raw = jnp.concatenate([raw, es.obs[None, :, : self.O]], axis=0).swapaxes(0, 1)
         ag = jnp.concatenate([ag, es.info["achieved_goal"][None]], axis=0).swapaxes(0, 1)
         goal, act = goal.swapaxes(0, 1), act.swapaxes(0, 1)
         split = jnp.where(first >= 0, first + 1, T)  # main: [0, split), post: [split, T)
+        # Transitions from the first jump on are dropped (see `jumped` above).
+        jumped = jumped.swapaxes(0, 1)
+        cut = jnp.where(jnp.any(jumped, axis=1), jnp.argmax(jumped, axis=1), T).astype(jnp.int32)
         zeros = jnp.zeros((E,), jnp.int32)
-        full = jnp.full((E,), T, jnp.int32)
+        main_end = jnp.minimum(split, cut)
         state = state.replace(
-            main=replay.add_episodes(state.main, raw, ag, goal, act, zeros, split),
-            post=replay.add_episodes(state.post, raw, ag, goal, act, split, full),
-            bf=replay.add_episodes(state.bf, raw, ag, goal, act, zeros, split),
-            pool=curriculum.pool_add(state.pool, ag, self.c.moved_threshold),
+            main=replay.add_episodes(state.main, raw, ag, goal, act, zeros, main_end),
+            post=replay.add_episodes(state.post, raw, ag, goal, act, split,
+                                     jnp.maximum(split, cut)),
+            bf=replay.add_episodes(state.bf, raw, ag, goal, act, zeros, main_end),
+            pool=curriculum.pool_add(state.pool, ag, self.c.moved_threshold,
+                                     keep=cut == T),
             env_steps=state.env_steps + E * T,
             rng=rng,
         )
@@ -323,6 +333,7 @@ class Program:
                 state.goals - jnp.mean(ag0, axis=0, keepdims=True), axis=-1)),
             "train/final_dist": jnp.mean(jnp.linalg.norm(ag[:, -1] - final, axis=-1)),
             "train/nan_actions": jnp.sum(es.metrics["nan_actions"]),
+            "train/cut_episodes": jnp.sum((cut < T).astype(jnp.float32)),
         }
         return state, metrics
 

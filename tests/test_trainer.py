@@ -177,3 +177,47 @@ def test_batched_init_on_one_cpu_device_does_not_hang():
     assert out.returncode == 0, out.stderr[-3000:]
     # the last line: importing mujoco.mjx prints warp notices first
     assert out.stdout.strip().splitlines()[-1].split() == ["1", "0", "2"], out.stdout
+
+
+def test_nan_reset_inside_an_episode_cuts_its_trajectory():
+    """An env whose physics guard restarts it mid-episode (metrics["nan_physics"] grows, as the
+    Ant's does) must not leave a transition across the jump in any buffer, nor the trajectory
+    in the curriculum pool."""
+    import jax.numpy as jnp
+
+    from envs_mjx.point_maze import PointMazeEnv
+
+    class Jumpy(PointMazeEnv):
+        """Every env jumps by 3 in x at its 7th step (transition t = 6) when `jump` is set."""
+
+        jump = True
+
+        def reset_with_goal(self, rng, goal):
+            s = super().reset_with_goal(rng, goal)
+            return s.replace(metrics={**s.metrics, "nan_physics": jnp.zeros(())})
+
+        def step(self, state, action):
+            new = super().step(state, action)
+            bad = (new.info["steps"] == 7) & self.jump
+            ag = new.info["achieved_goal"] + jnp.where(bad, 3.0, 0.0) * jnp.array([1.0, 0.0])
+            return new.replace(
+                info={**new.info, "achieved_goal": ag},
+                metrics={**new.metrics,
+                         "nan_physics": state.metrics["nan_physics"] + bad.astype(jnp.float32)})
+
+    counts = {}
+    for jump in (True, False):
+        prog = Program(dataclasses.replace(TINY, num_envs=2))
+        prog.env = Jumpy("PointUMaze")
+        prog.env.jump = jump
+        state = prog.init(jax.random.PRNGKey(0), prog.default_hparams())
+        state, m = jax.jit(lambda s, p=prog: p.collect(s, True))(state)
+        counts[jump] = (float(m["train/cut_episodes"]),
+                        int(state.main.size) + int(state.post.size), int(state.pool.valid.sum()))
+        for name in ("main", "post", "bf"):
+            buf = getattr(state, name)
+            n = int(buf.size)
+            step = np.linalg.norm(np.asarray(buf.next_ag[:n] - buf.ag[:n]), axis=-1)
+            assert step.max(initial=0.0) < 2.0, name  # no transition bridges the jump
+    assert counts[True] == (2.0, 2 * 6, 0)  # transitions 0..5 of each episode, no pool entry
+    assert counts[False][:2] == (0.0, 2 * 100) and counts[False][2] > 0
