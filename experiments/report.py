@@ -1,0 +1,131 @@
+"""Training results as committed files:  python -m experiments.report SWEEP_DIR OUT_DIR [--label L]
+
+From a sweep directory (one sub-directory per member, each with metrics.jsonl) writes into
+OUT_DIR:
+- one CSV per member (<member>.csv) with a row per evaluation: env_steps, eval/success_rate, the
+  curriculum's distance to the final goal, and what tells a healthy critic from a diverging one
+  (Q against the band [r_min, r_max] / (1 − γ), the rewards' range and where positive rewards
+  come from, f_φ's statistics);
+- summary.md: per seed the env steps at which eval success first reached 0.9, the final
+  success, env steps and wall-clock; then the median over seeds;
+- curves.png: eval success and curriculum distance to the final goal (paper Fig. 4), mean ±
+  standard error over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+
+import numpy as np
+
+from experiments.plot import load_records
+
+COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
+           "train/goal_to_final", "train/curriculum_success", "sac/q_mean", "sac/q_band_low",
+           "sac/q_band_high", "sac/reward_mean", "sac/reward_max", "sac/pos_main",
+           "sac/pos_post", "sac/pos_relabelled", "sac/alpha", "sac/entropy", "f/stat_max",
+           "f/stat_std", "f/wasserstein")
+
+
+def member_rows(run_dir: str) -> list[dict]:
+    """One row per evaluation; each training metric from the latest round that logged it."""
+    rows, latest = [], {}
+    for rec in load_records(run_dir):
+        if rec.get("final"):
+            continue
+        latest.update({k: v for k, v in rec.items() if isinstance(v, int | float)})
+        if "eval/success_rate" in rec:
+            rows.append({k: latest.get(k, "") for k in COLUMNS})
+    return rows
+
+
+def steps_to(rows: list[dict], level: float = 0.9) -> int | None:
+    for r in rows:
+        if r["eval/success_rate"] >= level:
+            return int(r["env_steps"])
+    return None
+
+
+def write(sweep_dir: str, out: str, label: str) -> list[dict]:
+    os.makedirs(out, exist_ok=True)
+    members = sorted(d for d in os.listdir(sweep_dir)
+                     if os.path.isfile(os.path.join(sweep_dir, d, "metrics.jsonl")))
+    if not members:
+        raise ValueError(f"no member directories with metrics.jsonl under {sweep_dir!r}")
+    table = []
+    curves = {}
+    for m in members:
+        rows = member_rows(os.path.join(sweep_dir, m))
+        if not rows:
+            continue
+        with open(os.path.join(out, f"{m}.csv"), "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows(rows)
+        curves[m] = rows
+        table.append({"member": m, "steps_to_0.9": steps_to(rows),
+                      "final_success": rows[-1]["eval/success_rate"],
+                      "env_steps": int(rows[-1]["env_steps"]),
+                      "wall_s": round(float(rows[-1]["wall_s"]), 1)})
+    reached = [t["steps_to_0.9"] for t in table if t["steps_to_0.9"] is not None]
+    lines = [f"# {label}", "",
+             "| member | steps to 0.9 | final success | env steps | wall-clock (s) |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {t['member']} | {t['steps_to_0.9'] or '—'} | {t['final_success']:.2f} | "
+              f"{t['env_steps']:,} | {t['wall_s']} |" for t in table]
+    # A seed that never reached 0.9 counts as beyond its budget: the median is then a bound.
+    unreached = [np.inf] * (len(table) - len(reached))
+    med = np.median(reached + unreached) if table else np.nan
+    lines += ["", f"Seeds reaching 0.9: {len(reached)} / {len(table)}; median steps to 0.9: "
+              + (f"{med:,.0f}" if np.isfinite(med) else "not reached by half the seeds")]
+    with open(os.path.join(out, "summary.md"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+    _plot(curves, os.path.join(out, "curves.png"), label)
+    return table
+
+
+def _plot(curves: dict, path: str, label: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    n = min(len(r) for r in curves.values())
+    x = np.array([r["env_steps"] for r in next(iter(curves.values()))[:n]], float)
+    for ax, key, name in ((axes[0], "eval/success_rate", "eval success rate"),
+                          (axes[1], "train/goal_to_final", "curriculum goal to final goal")):
+        y = np.array([[float(r[key]) if r[key] != "" else np.nan for r in rows[:n]]
+                      for rows in curves.values()])
+        mean = np.nanmean(y, 0)
+        se = np.nanstd(y, 0) / np.sqrt(max(len(y), 1))
+        for row in y:
+            ax.plot(x, row, lw=0.6, alpha=0.35)
+        ax.plot(x, mean, lw=2, color="k", label=f"mean ± s.e. (n={len(y)})")
+        ax.fill_between(x, mean - se, mean + se, color="k", alpha=0.15)
+        ax.set(xlabel="env steps", ylabel=name)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(label, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("sweep_dir")
+    ap.add_argument("out_dir")
+    ap.add_argument("--label", default=None)
+    args = ap.parse_args()
+    table = write(args.sweep_dir, args.out_dir, args.label or os.path.basename(args.sweep_dir))
+    print(open(os.path.join(args.out_dir, "summary.md")).read())
+    if not table:
+        raise SystemExit("no evaluations found")
+
+
+if __name__ == "__main__":
+    main()
