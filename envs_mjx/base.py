@@ -1,7 +1,8 @@
 """The goal-env contract shared by every MJX environment of this package.
 
 A `GoalEnv` is a brax `Env` (so brax wrappers accept it) whose `State.info` carries
-`achieved_goal`, `goal`, `success` and `steps`. Subclasses implement only the physics:
+`achieved_goal`, `goal`, `success` and `t` (the env's own step counter; brax's wrappers own
+`steps`, `truncation` and the `metrics` entries they add). Subclasses implement only the physics:
 
     _reset_physics(rng) -> (pipeline_state, raw_obs [obs_size], achieved_goal [goal_size])
     _step_physics(pipeline_state, action) -> (pipeline_state, raw_obs, achieved_goal)
@@ -126,13 +127,21 @@ class GoalEnv(Env, abc.ABC):
                 "achieved_goal": ag,
                 "goal": goal,
                 "success": success.astype(jnp.float32),
-                "steps": jnp.zeros((), jnp.int32),
+                "t": jnp.zeros((), jnp.int32),
             },
         )
 
     def step(self, state: State, action: jax.Array) -> State:
         """One env step. Actions are clipped to the box; NaN actions become zeros (counted in
-        `metrics["nan_actions"]`; under `jax_debug_nans` they raise instead)."""
+        `metrics["nan_actions"]`; under `jax_debug_nans` they raise instead).
+
+        `info["t"]` counts the steps of the episode (1 … horizon) and `done` is set at t = horizon.
+        A state whose counter has reached the horizon starts counting again from 1: brax's
+        AutoResetWrapper restores the physics and obs of a done env but not our info, so without
+        this every step after its first episode would be `done`. brax wrappers own `info["steps"]`
+        and `info["truncation"]` (EpisodeWrapper) and may add `metrics` entries (EvalWrapper adds
+        "reward"): those are carried through untouched, so the state keeps the tree structure
+        that their `lax.scan` loops require."""
         action = jnp.asarray(action, jnp.float32)
         if action.shape != (self.spec.action_size,):
             raise ValueError(
@@ -146,14 +155,18 @@ class GoalEnv(Env, abc.ABC):
             pipeline_state, raw_obs, ag = self._step_physics(state.pipeline_state, action)
         goal = state.info["goal"]
         success = self.is_success(ag, goal).astype(jnp.float32)
-        steps = state.info["steps"] + 1
+        t = state.info["t"]
+        t = jnp.where(t >= self.spec.horizon, 0, t) + 1
         return state.replace(
             pipeline_state=pipeline_state,
             obs=self._policy_obs(raw_obs, ag, goal),
             reward=success - 1.0,  # sparse: 0 on success, −1 otherwise (HER convention)
-            done=(steps >= self.spec.horizon).astype(jnp.float32),
-            metrics={"nan_actions": state.metrics["nan_actions"] + bad.astype(jnp.float32)},
-            info={**state.info, "achieved_goal": ag, "success": success, "steps": steps},
+            done=(t >= self.spec.horizon).astype(jnp.float32),
+            metrics={
+                **state.metrics,
+                "nan_actions": state.metrics["nan_actions"] + bad.astype(jnp.float32),
+            },
+            info={**state.info, "achieved_goal": ag, "success": success, "t": t},
         )
 
     # ---- goal-env extras --------------------------------------------------------------------

@@ -264,7 +264,7 @@ class Program:
                 a = sac.act(state.sac, self.scale_obs(es.obs), k_act, False)
             nxt = jax.vmap(env.step)(es, a)
             succ = nxt.info["success"] > 0
-            first = jnp.where(succ & ~reached & (first < 0), nxt.info["steps"] - 1, first)
+            first = jnp.where(succ & ~reached & (first < 0), nxt.info["t"] - 1, first)
             reached = reached | succ
             since = since + 1
             switch = reached & (succ | (since >= cfg.explore_every))

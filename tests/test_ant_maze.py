@@ -64,7 +64,7 @@ def make_rollout(env):
                 "goal": s.info["goal"],
                 "success": s.info["success"],
                 "reward": s.reward,
-                "steps": s.info["steps"],
+                "t": s.info["t"],
                 "nan_physics": s.metrics["nan_physics"],
             }
             return s, out
@@ -285,7 +285,7 @@ def test_no_nan_and_nan_reset(wall_traj):
     assert np.all(traj["nan_physics"][0, 1:] == 0) and traj["nan_physics"][0, 0] == 1
     assert np.linalg.norm(traj["qpos"][0, 0, :2]) < 0.3
     np.testing.assert_array_equal(traj["goal"][:, 0], np.tile(goals[0], (T, 1)))
-    np.testing.assert_array_equal(traj["steps"][:, 0], np.arange(1, T + 1))
+    np.testing.assert_array_equal(traj["t"][:, 0], np.arange(1, T + 1))
 
 
 def test_success_flag_and_reward(env, wall_traj, gait_traj):

@@ -370,7 +370,7 @@ def test_shapes_under_vmap_and_jit(name, ro):
     assert env.observation_size == 10 and env.action_size == 2 and env.goal_size == 2
     assert obs.shape == (t, E, 10) and ag.shape == (t, E, 2) and succ.shape == (t, E)
     assert state.obs.shape == (E, 10) and state.reward.shape == (E,) and state.done.shape == (E,)
-    assert state.info["steps"].shape == (E,) and np.all(state.info["steps"] == t)
+    assert state.info["t"].shape == (E,) and np.all(state.info["t"] == t)
     assert np.all(state.done == 1.0)
     np.testing.assert_array_equal(state.reward, state.info["success"] - 1.0)
     np.testing.assert_array_equal(obs[..., 6:8], ag)  # policy obs = [raw, ag, goal]
@@ -393,7 +393,7 @@ def test_reset_distribution(name, ro):
     assert np.all(np.abs(q) <= 0.1) and np.abs(q).max() > 0.09
     assert abs(v.std() - 0.1) < 0.01 and abs(v.mean()) < 0.01
     np.testing.assert_array_equal(s.obs[:, :6], np.concatenate([q, v], 1))
-    np.testing.assert_array_equal(s.info["steps"], 0)
+    np.testing.assert_array_equal(s.info["t"], 0)
 
 
 def test_nan_action_replaced_and_counted(ro):
@@ -468,7 +468,7 @@ def test_with_goal_changes_only_goal_and_success(name, ro):
     np.testing.assert_array_equal(s2.obs[:, 8:], new_goals)
     np.testing.assert_array_equal(s2.info["goal"], new_goals)
     np.testing.assert_array_equal(s2.info["success"], (np.arange(E) % 2 == 0).astype(np.float32))
-    for k in ("achieved_goal", "steps"):
+    for k in ("achieved_goal", "t"):
         np.testing.assert_array_equal(s2.info[k], state.info[k])
     np.testing.assert_array_equal(s2.reward, state.reward)
     np.testing.assert_array_equal(s2.done, state.done)
@@ -487,7 +487,7 @@ def test_auto_reset_only_done_envs(ro):
     )
     d = done > 0
     np.testing.assert_array_equal(out.info["goal"][d], np.asarray(goals)[d])
-    np.testing.assert_array_equal(out.info["steps"][d], 0)
+    np.testing.assert_array_equal(out.info["t"][d], 0)
     np.testing.assert_array_equal(out.obs[d, 8:], np.asarray(goals)[d])
     assert np.all(np.abs(out.pipeline_state.qpos[d]) <= 0.1)
     np.testing.assert_array_equal(out.done[d], 0.0)
@@ -495,7 +495,7 @@ def test_auto_reset_only_done_envs(ro):
     jax.tree.map(keep, out.pipeline_state, state.pipeline_state)
     keep(out.obs, state.obs)
     keep(out.info["goal"], state.info["goal"])
-    keep(out.info["steps"], state.info["steps"])
+    keep(out.info["t"], state.info["t"])
     with pytest.raises(ValueError, match="goals shape"):
         envs_mjx.auto_reset(env, state, jax.random.key(0), goals[:3])
 
