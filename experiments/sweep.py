@@ -63,7 +63,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     start = 0
     failed = np.zeros(len(mems), bool)
     if resume:
-        state, meta = checkpoint.restore(out, state)
+        state, meta = checkpoint.restore(out, state, config=config)  # refuses another config
         start, failed = meta["round"], np.asarray(meta["failed"], bool)
     dirs = [os.path.join(out, m.name) for m in mems]
     logs = []
@@ -103,7 +103,8 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                         failed=int(failed.sum()))
         out_of_time = time_limit_s is not None and time.time() - t0 > time_limit_s
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
-            checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist()})
+            checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist(),
+                                                "config": dataclasses.asdict(config)})
             last_ckpt = steps
         if out_of_time:
             print(f"time limit {time_limit_s:.0f} s reached after {steps:,} env steps per "

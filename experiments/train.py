@@ -3,7 +3,9 @@
 This file is the host side (the one place where Python meets jitted code): it builds the
 `Program`, runs the schedule round by round through the jitted `Runner`, shows progress, writes
 JSONL/CSV/TensorBoard logs and orbax checkpoints, and draws the plots at the end.
-`--resume DIR` continues a run from its latest checkpoint (bit-identical on CPU).
+`--resume DIR` continues a run from its latest checkpoint (bit-identical on CPU) with the run's
+saved `config.json`: flags may change only `checkpoint.SAFE_OVERRIDES` (budget, checkpoint and
+eval cadence, run dir) and `--time-limit-s`; any other flag that differs is refused.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Sequence
 
 import jax
 import numpy as np
@@ -36,6 +39,19 @@ def config_of(args: Args) -> TrainConfig:
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
     config = TrainConfig(**fields)
     return resolve(cpu_demo(config) if args.demo else config)
+
+
+def parse(argv: Sequence[str] | None = None) -> tuple[Args, TrainConfig]:
+    """Command line → (args, config). With `--resume DIR` the flags are parsed a second time
+    with the run's saved config as their defaults, so a flag not given keeps the saved value
+    (not the code's default) and `checkpoint.resume_config` refuses any unsafe change."""
+    args = tyro.cli(Args, args=argv)
+    if args.resume is None:
+        return args, config_of(args)
+    saved = checkpoint.load_config(args.resume)
+    defaults = Args(**dataclasses.asdict(saved), resume=args.resume)
+    args = tyro.cli(Args, args=argv, default=defaults)
+    return args, checkpoint.resume_config(args.resume, config_of(args))
 
 
 def default_run_dir(config: TrainConfig) -> str:
@@ -82,10 +98,19 @@ class Logger:
         self.tb.close()
 
 
-def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
+def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool = False,
           progress: bool = True, time_limit_s: float | None = None) -> dict:
     """Run `config` to its budget (or `time_limit_s` of wall-clock, whichever comes first);
-    returns the final metrics. Writes everything to run_dir."""
+    returns the final metrics. Writes everything to run_dir.
+
+    resume: continue the run in `run_dir` with its saved config (`config` None: as saved; else
+    it may differ only in `checkpoint.SAFE_OVERRIDES`, ValueError otherwise)."""
+    if resume:
+        if run_dir is None:
+            raise ValueError("resume=True needs the run_dir to continue")
+        config = checkpoint.resume_config(run_dir, config)
+    elif config is None:
+        raise ValueError("a new run needs a config")
     config = resolve(config)
     run_dir = run_dir or config.run_dir or default_run_dir(config)
     os.makedirs(run_dir, exist_ok=True)
@@ -95,11 +120,10 @@ def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
     state = runner.init(jax.random.PRNGKey(config.seed), program.default_hparams())
     start_round = 0
     if resume:
-        state, meta = checkpoint.restore(run_dir, state)
+        state, meta = checkpoint.restore(run_dir, state, config=config)
         start_round = meta["round"]
     else:
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(dataclasses.asdict(config), f, indent=1)
+        checkpoint.save_config(run_dir, config)
     per_round = config.num_envs * program.T
     n_rounds = -(-config.total_env_steps // per_round)
     log = Logger(run_dir, resume)
@@ -122,7 +146,8 @@ def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
                         sps=f"{steps / max(record['wall_s'], 1e-9):.0f}")
         out_of_time = time_limit_s is not None and record["wall_s"] > time_limit_s
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
-            checkpoint.save(run_dir, steps, state, {"round": r + 1, "config": config})
+            checkpoint.save(run_dir, steps, state,
+                            {"round": r + 1, "config": dataclasses.asdict(config)})
             last_ckpt = steps
         if out_of_time:
             break
@@ -136,9 +161,8 @@ def train(config: TrainConfig, run_dir: str | None = None, resume: bool = False,
     return final
 
 
-def main() -> None:
-    args = tyro.cli(Args)
-    config = config_of(args)
+def main(argv: Sequence[str] | None = None) -> None:
+    args, config = parse(argv)
     out = train(config, run_dir=args.resume or args.run_dir, resume=args.resume is not None,
                 time_limit_s=args.time_limit_s)
     print(f"result: env={config.env} env_steps={out['env_steps']} "

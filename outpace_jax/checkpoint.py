@@ -1,21 +1,41 @@
 """Orbax checkpoints of a whole `TrainState` (networks, optimiser states, targets, temperature,
 buffers, curriculum pool, RNG), with host metadata beside them.
 
-Layout: `<run_dir>/checkpoints/<env_steps>/` (orbax) and `.../<env_steps>.json` (host metadata:
-round index, config). A checkpoint is written to a temporary name and renamed by orbax, so an
-interrupted save never replaces a good one; `latest` skips directories orbax did not finish.
+Layout: `<run_dir>/config.json` (the resolved `TrainConfig` of the run),
+`<run_dir>/checkpoints/<env_steps>/` (orbax) and `.../<env_steps>.json` (host metadata: round
+index, the config as a dict). A checkpoint is written to a temporary name and renamed by orbax,
+so an interrupted save never replaces a good one; `latest` skips directories orbax did not finish.
+
+Resuming continues the run's own config: `resume_config` takes the saved one and lets a caller
+change only the fields in `SAFE_OVERRIDES` (they change neither the program nor its random
+stream); any other difference is a ValueError naming the field and both values, so a resumed
+run never silently continues with other settings.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import typing
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
 
-__all__ = ["CheckpointError", "latest", "restore", "save"]
+from outpace_jax.config import TrainConfig, resolve
+
+__all__ = ["CheckpointError", "SAFE_OVERRIDES", "check_config", "config_from_dict", "latest",
+           "load_config", "restore", "resume_config", "save", "save_config"]
+
+# Fields a resumed run may change: the budget, how often it checkpoints and evaluates (evaluation
+# draws from a key folded out of the state's and leaves the state alone), and where it writes.
+SAFE_OVERRIDES = ("total_env_steps", "checkpoint_every", "eval_every", "run_dir")
+
+# Fields that older runs saved and that no longer exist (they had no effect on training).
+_REMOVED_FIELDS = ("log_every_rounds",)
+
+CONFIG_FILE = "config.json"
 
 
 class CheckpointError(RuntimeError):
@@ -48,11 +68,14 @@ def latest(run_dir: str) -> int | None:
     return max(steps) if steps else None
 
 
-def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, dict]:
+def restore(run_dir: str, target: Any, step: int | None = None,
+            config: TrainConfig | None = None) -> tuple[Any, dict]:
     """Restore into the structure (and shardings) of `target`, e.g. a freshly initialised state.
 
     Raises CheckpointError naming the path when nothing is there, when the tree or shapes do
-    not match `target`, or when the files are damaged.
+    not match `target`, or when the files are damaged. With `config`, the config stored in the
+    checkpoint's metadata must equal it up to `SAFE_OVERRIDES` (`check_config`'s ValueError
+    otherwise); checkpoints without a stored config dict (older runs) are not compared.
     """
     step = latest(run_dir) if step is None else step
     if step is None:
@@ -74,4 +97,72 @@ def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, di
     ]
     if mismatched:
         raise CheckpointError(f"checkpoint {path!r} does not match the run: {mismatched[:3]}")
+    if config is not None and isinstance(meta.get("config"), dict):
+        check_config(config_from_dict(meta["config"]), config, where=f"checkpoint {path!r}")
     return state, meta
+
+
+# ---- the run's config ------------------------------------------------------------------------
+def config_from_dict(d: dict) -> TrainConfig:
+    """A `TrainConfig` from its JSON form (lists back to tuples). Fields that older versions
+    wrote and that were since removed are dropped; unknown keys raise ValueError naming them."""
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(d) - known - set(_REMOVED_FIELDS))
+    if unknown:
+        raise ValueError(f"unknown TrainConfig fields {unknown}")
+    hints = typing.get_type_hints(TrainConfig)
+    kw = {}
+    for k, v in d.items():
+        if k not in known:
+            continue
+        if isinstance(v, list) and typing.get_origin(hints[k]) is tuple:
+            v = tuple(v)
+        kw[k] = v
+    return TrainConfig(**kw)
+
+
+def save_config(run_dir: str, config: TrainConfig) -> str:
+    """Write `config` as `<run_dir>/config.json`; returns the path."""
+    path = os.path.join(run_dir, CONFIG_FILE)
+    with open(path, "w") as f:
+        json.dump(dataclasses.asdict(config), f, indent=1)
+    return path
+
+
+def load_config(run_dir: str) -> TrainConfig:
+    """The config a run saved in `<run_dir>/config.json`; CheckpointError naming the path when it
+    is missing or unreadable."""
+    path = os.path.join(run_dir, CONFIG_FILE)
+    try:
+        with open(path) as f:
+            return config_from_dict(json.load(f))
+    except (OSError, ValueError, TypeError) as e:  # missing, not JSON, or not a TrainConfig
+        raise CheckpointError(f"run config {path!r} cannot be read: {e}") from e
+
+
+def check_config(saved: TrainConfig, requested: TrainConfig,
+                 where: str = "the saved run") -> None:
+    """Raise ValueError naming every field outside `SAFE_OVERRIDES` where `requested` differs
+    from `saved` (both resolved first, so `None` and the default it stands for agree), with
+    both values."""
+    saved, requested = resolve(saved), resolve(requested)
+    diff = [
+        f"{f.name}: {getattr(saved, f.name)!r} in {where}, {getattr(requested, f.name)!r} now"
+        for f in dataclasses.fields(TrainConfig)
+        if f.name not in SAFE_OVERRIDES and getattr(saved, f.name) != getattr(requested, f.name)
+    ]
+    if diff:
+        raise ValueError(
+            "a resumed run keeps its config; only "
+            f"{', '.join(SAFE_OVERRIDES)} may change. Differences: " + "; ".join(diff)
+        )
+
+
+def resume_config(run_dir: str, requested: TrainConfig | None = None) -> TrainConfig:
+    """The config to continue the run in `run_dir` with: the saved one, with `requested`'s
+    values of `SAFE_OVERRIDES` when given (any other difference: `check_config`'s ValueError)."""
+    saved = load_config(run_dir)
+    if requested is None:
+        return saved
+    check_config(saved, requested)
+    return dataclasses.replace(saved, **{k: getattr(requested, k) for k in SAFE_OVERRIDES})

@@ -1,0 +1,135 @@
+"""Resuming a run continues its own saved config: flags may change only the safe fields."""
+
+import dataclasses
+import json
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import train as train_cli
+from outpace_jax import checkpoint
+from outpace_jax.config import TrainConfig, resolve
+
+OFFICIAL = resolve(TrainConfig(env="PointNMaze", preset="official", seed=3, num_envs=4,
+                               sac_hidden=(32, 32), total_env_steps=50_000))
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    d = str(tmp_path / "run")
+    os.makedirs(d)
+    checkpoint.save_config(d, OFFICIAL)
+    return d
+
+
+def test_resume_without_flags_keeps_the_saved_official_config(run_dir):
+    args, config = train_cli.parse(["--resume", run_dir])
+    assert config == OFFICIAL
+    # the fields the preset resolved differ from the code's defaults, so they were not rebuilt
+    assert config.preset == "official" and config.temperature_rule == "clipped"
+    assert config.f_activation == "tanh" and config.sac_hidden == (32, 32)
+    assert config != resolve(TrainConfig(env="PointNMaze"))
+    assert args.resume == run_dir
+
+
+@pytest.mark.parametrize("flags, field, old, new", [
+    (["--preset", "paper"], "preset", "'official'", "'paper'"),
+    (["--sac-hidden", "64", "64"], "sac_hidden", "(32, 32)", "(64, 64)"),
+    (["--seed", "4"], "seed", "3", "4"),
+])
+def test_resume_refuses_a_conflicting_flag(run_dir, flags, field, old, new):
+    with pytest.raises(ValueError, match=rf"{field}: {_re(old)} in .*, {_re(new)} now"):
+        train_cli.parse(["--resume", run_dir, *flags])
+
+
+def test_resume_refuses_the_demo_of_a_full_run(run_dir):
+    with pytest.raises(ValueError, match="batch_size: 512 in .*, 256 now"):
+        train_cli.parse(["--resume", run_dir, "--demo"])
+
+
+def test_resume_accepts_safe_overrides(run_dir):
+    args, config = train_cli.parse(["--resume", run_dir, "--total-env-steps", "80000",
+                                    "--checkpoint-every", "5000", "--time-limit-s", "30"])
+    assert config.total_env_steps == 80_000 and config.checkpoint_every == 5000
+    assert args.time_limit_s == 30
+    assert dataclasses.replace(config, total_env_steps=OFFICIAL.total_env_steps,
+                               checkpoint_every=OFFICIAL.checkpoint_every) == OFFICIAL
+    # a flag given with the saved value is no change at all
+    _, same = train_cli.parse(["--resume", run_dir, "--preset", "official"])
+    assert same == OFFICIAL
+
+
+def test_train_resume_checks_before_building(run_dir):
+    """The library entry point refuses too (before any compile)."""
+    with pytest.raises(ValueError, match="preset: 'official'"):
+        train_cli.train(resolve(TrainConfig(env="PointNMaze")), run_dir=run_dir, resume=True)
+    with pytest.raises(ValueError, match="needs the run_dir"):
+        train_cli.train(None, resume=True)
+
+
+def test_config_json_round_trip_and_old_fields(run_dir):
+    assert checkpoint.load_config(run_dir) == OFFICIAL
+    path = os.path.join(run_dir, "config.json")
+    with open(path) as f:
+        d = json.load(f)
+    with open(path, "w") as f:  # a run written before log_every_rounds was removed
+        json.dump({**d, "log_every_rounds": 1}, f)
+    assert checkpoint.load_config(run_dir) == OFFICIAL
+    with open(path, "w") as f:
+        json.dump({**d, "no_such_field": 1}, f)
+    with pytest.raises(checkpoint.CheckpointError, match="no_such_field"):
+        checkpoint.load_config(run_dir)
+    with open(path, "w") as f:
+        f.write("{not json")
+    with pytest.raises(checkpoint.CheckpointError, match="config.json"):
+        checkpoint.load_config(run_dir)
+    with pytest.raises(checkpoint.CheckpointError, match="config.json"):
+        checkpoint.load_config(os.path.dirname(run_dir) + "/missing")
+
+
+def _tiny_state():
+    return {"w": jnp.arange(6.0).reshape(2, 3), "n": jnp.int32(7)}
+
+
+def test_checkpoint_stores_and_checks_its_config(tmp_path):
+    d = str(tmp_path)
+    state = _tiny_state()
+    checkpoint.save(d, 10, state, {"round": 1, "config": dataclasses.asdict(OFFICIAL)})
+    target = {"w": jnp.zeros((2, 3)), "n": jnp.int32(0)}
+    # a safe difference restores
+    restored, meta = checkpoint.restore(
+        d, target, config=dataclasses.replace(OFFICIAL, total_env_steps=1))
+    np.testing.assert_array_equal(restored["w"], state["w"])
+    assert int(restored["n"]) == 7 and meta["round"] == 1
+    with pytest.raises(ValueError, match="cost_form: 'official' in checkpoint .*'paper' now"):
+        checkpoint.restore(d, target, config=dataclasses.replace(OFFICIAL, cost_form="paper"))
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    d = str(tmp_path)
+    path = checkpoint.save(d, 10, _tiny_state(), {"round": 1})
+    target = _tiny_state()
+    with open(path + ".json", "w") as f:
+        f.write("{truncated")
+    with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{path}' cannot be"):
+        checkpoint.restore(d, target)
+    path = checkpoint.save(d, 20, _tiny_state(), {"round": 2})
+    for root, _, files in os.walk(path):
+        for name in files:
+            p = os.path.join(root, name)
+            if os.path.getsize(p) > 0 and "manifest" not in name:
+                with open(p, "wb") as f:
+                    f.write(b"garbage")
+    with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{path}' cannot be"):
+        checkpoint.restore(d, target)
+    good = checkpoint.save(d, 30, _tiny_state(), {"round": 3})
+    with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{good}'.*shape"):
+        checkpoint.restore(d, {"w": jnp.zeros((3, 3)), "n": jnp.int32(0)})
+
+
+def _re(s):
+    import re
+
+    return re.escape(s)
