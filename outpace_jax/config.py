@@ -8,16 +8,14 @@ where the reference code differs (SPEC lists them) to the code's choice.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import types
+import typing
 from typing import Literal
 
 import jax.numpy as jnp
 from flax import struct
-
-PRESETS = ("paper", "official")
-COSTS = ("outpace", "only_cnml", "only_f")
-REWARDS = ("potential", "sparse")
-MATCHERS = ("auction", "sinkhorn", "hungarian", "scipy")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +92,35 @@ class HParams:
 SWEEPABLE = tuple(f.name for f in dataclasses.fields(HParams))
 
 
+@functools.cache
+def literal_fields(cls: type) -> dict[str, tuple]:
+    """{field: allowed values} for every dataclass field of `cls` typed `Literal[...]` or
+    `Literal[...] | None` (None then allowed too), read from the type hints, so a new Literal
+    field is validated without further code."""
+    out = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        if name not in {f.name for f in dataclasses.fields(cls)}:
+            continue
+        args = (hint,)
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):
+            args = typing.get_args(hint)
+        allowed = tuple(v for a in args if typing.get_origin(a) is Literal
+                        for v in typing.get_args(a))
+        if allowed:
+            out[name] = allowed + ((None,) if type(None) in args else ())
+    return out
+
+
+def check_literals(obj: object) -> None:
+    """ValueError naming the field, its value and the allowed values for the first Literal
+    field of the dataclass instance `obj` whose value is not one of them."""
+    for name, allowed in literal_fields(type(obj)).items():
+        value = getattr(obj, name)
+        # `in` alone would accept 1 for True or 0.0 for 0; the allowed values are str/None
+        if not any(value is a or (type(value) is type(a) and value == a) for a in allowed):
+            raise ValueError(f"{name}={value!r}; choose one of {allowed}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Everything that shapes the program. `None` means "the env's or preset's default"
@@ -153,21 +180,18 @@ class TrainConfig:
     eval_every: int = 10_000
     eval_episodes: int = 10
     # host side
-    log_every_rounds: int = 1
     checkpoint_every: int = 100_000
     run_dir: str | None = None
 
     def __post_init__(self):
         if self.env not in ENV_CONSTANTS:
             raise ValueError(f"env={self.env!r} unknown; known: {', '.join(ENV_CONSTANTS)}")
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset={self.preset!r}; choose one of {PRESETS}")
+        check_literals(self)
         positive = ("total_env_steps", "num_envs", "num_goals", "goal_every_rounds",
                     "batch_size", "buffer_capacity", "post_capacity", "f_ensemble", "f_every",
                     "f_steps", "f_batch", "cnml_every", "cnml_points", "cnml_outer_points",
                     "num_outcomes", "pool_trajectories", "explore_every",
-                    "explore_candidates", "eval_every", "eval_episodes", "log_every_rounds",
-                    "checkpoint_every")
+                    "explore_candidates", "eval_every", "eval_episodes", "checkpoint_every")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
@@ -181,9 +205,6 @@ class TrainConfig:
             raise ValueError(f"future_p={self.future_p} must be in [0, 1]")
         if not 0.0 <= self.post_frac < 1.0:
             raise ValueError(f"post_frac={self.post_frac} must be in [0, 1)")
-        for name, allowed in (("cost", COSTS), ("reward", REWARDS), ("matcher", MATCHERS)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}={getattr(self, name)!r}; choose one of {allowed}")
 
     @property
     def constants(self) -> EnvConstants:
@@ -192,6 +213,11 @@ class TrainConfig:
     @property
     def official(self) -> bool:
         return self.preset == "official"
+
+
+# The allowed values, read from TrainConfig's Literal types (the one place they are written).
+PRESETS, COSTS, REWARDS, MATCHERS = (literal_fields(TrainConfig)[k]
+                                     for k in ("preset", "cost", "reward", "matcher"))
 
 
 def resolve(config: TrainConfig) -> TrainConfig:
@@ -218,7 +244,9 @@ def resolve(config: TrainConfig) -> TrainConfig:
 
 
 def default_hparams(config: TrainConfig) -> HParams:
-    """The env's and preset's hyperparameters as float32 scalars."""
+    """The env's and preset's hyperparameters as float32 scalars (`config` resolved here, so an
+    unresolved one works too)."""
+    config = resolve(config)
     c = config.constants
     off = config.official
     vals = dict(

@@ -9,8 +9,9 @@ goal (SPEC's [obs, ag, g]) and applies SPEC's input scaling before calling this 
 
 Reference constants: 3×512 ReLU actor and twin critics, orthogonal init (gain 1, zero bias),
 tanh-squashed Gaussian with log σ = min + ½(max − min)(tanh(raw) + 1) ∈ [−10, 2], γ 0.99,
-Adam lr 1e-4 (per-env eps: `ADAM_EPS`), batch 512, actor / temperature / soft-target (τ 0.01)
-updates every 2 critic updates, α_init 0.3, target entropy −|A|.
+Adam lr 1e-4 (per-env eps: `config.ENV_CONSTANTS[env].adam_eps`, the one table of per-env
+constants), batch 512, actor / temperature / soft-target (τ 0.01) updates every 2 critic updates,
+α_init 0.3, target entropy −|A|.
 
 Temperature (`SACConfig.temperature_rule`):
 - "sac" (paper, default): Adam on log α with loss mean(log α · sg(−log π − H̄)).
@@ -44,7 +45,6 @@ import optax
 from outpace_jax.networks import MLP
 
 __all__ = [
-    "ADAM_EPS",
     "SACConfig",
     "SACHParams",
     "SACState",
@@ -57,16 +57,6 @@ __all__ = [
     "critic_target",
     "q_values",
 ]
-
-# SPEC §2: Adam eps per env (the paper's env-specific table).
-ADAM_EPS: dict[str, float] = {
-    "PointUMaze": 1e-2,
-    "PointNMaze": 1e-2,
-    "PointSpiralMaze": 1e-8,
-    "AntUMaze": 1e-8,
-    "SawyerPegPush": 1e-2,
-    "SawyerPegPickPlace": 1e-2,
-}
 
 _TEMPERATURE_RULES = ("sac", "clipped")
 
@@ -115,7 +105,7 @@ class SACHParams:
 
     lr: float = 1e-4  # actor and critic Adam learning rate
     alpha_lr: float = 1e-4  # Adam lr on log α ("sac" rule)
-    adam_eps: float = 1e-8  # SPEC: 1e-2 for U, N, Sawyer; 1e-8 Spiral, Ant (see ADAM_EPS)
+    adam_eps: float = 1e-8  # SPEC: 1e-2 for U, N, Sawyer; 1e-8 Spiral, Ant (config.ENV_CONSTANTS)
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     gamma: float = 0.99

@@ -1,0 +1,79 @@
+"""TrainConfig validation: every Literal field, resolution, and the one table of env constants."""
+
+import dataclasses
+import math
+from typing import Literal
+
+import numpy as np
+import pytest
+
+from outpace_jax import config as cfg
+from outpace_jax import sac
+from outpace_jax.config import TrainConfig
+
+# Written out by hand, so a type-hint reader that misses a field (or a `| None`) fails here.
+EXPECTED_LITERALS = {
+    "preset": ("paper", "official"),
+    "sac_dtype": ("float32", "bfloat16"),
+    "temperature_rule": ("sac", "clipped", None),
+    "f_activation": ("relu", "tanh", None),
+    "reward": ("potential", "sparse"),
+    "reward_form": ("paper", "official", "scaled", None),
+    "outcome_noise_law": ("uniform", "normal", None),
+    "cost": ("outpace", "only_cnml", "only_f"),
+    "cost_form": ("paper", "objective", "official", None),
+    "matcher": ("auction", "sinkhorn", "hungarian", "scipy"),
+}
+
+
+def test_literal_fields_read_from_the_hints():
+    assert cfg.literal_fields(TrainConfig) == EXPECTED_LITERALS
+
+
+@pytest.mark.parametrize("field", sorted(EXPECTED_LITERALS))
+def test_every_literal_field_validated_at_construction(field):
+    allowed = EXPECTED_LITERALS[field]
+    for v in allowed:
+        assert getattr(TrainConfig(**{field: v}), field) == v
+    for bad in ("no-such-value", allowed[0].upper(), 1):
+        with pytest.raises(ValueError) as e:
+            TrainConfig(**{field: bad})
+        msg = str(e.value)
+        assert msg.startswith(f"{field}={bad!r}")
+        assert all(repr(a) in msg for a in allowed), msg
+    if None not in allowed:
+        with pytest.raises(ValueError, match=f"{field}=None"):
+            TrainConfig(**{field: None})
+
+
+def test_a_new_literal_field_is_covered_without_new_code():
+    @dataclasses.dataclass(frozen=True)
+    class Extended(TrainConfig):
+        mode: Literal["a", "b"] | None = None
+
+    assert Extended(mode="b").mode == "b" and Extended().mode is None
+    with pytest.raises(ValueError, match=r"mode='c'; choose one of \('a', 'b', None\)"):
+        Extended(mode="c")
+
+
+def test_default_hparams_resolves_its_config():
+    for preset in ("paper", "official"):
+        raw = TrainConfig(env="PointSpiralMaze", preset=preset)
+        hp, hp_resolved = cfg.default_hparams(raw), cfg.default_hparams(cfg.resolve(raw))
+        for f in dataclasses.fields(hp):
+            np.testing.assert_array_equal(getattr(hp, f.name), getattr(hp_resolved, f.name))
+    assert float(cfg.default_hparams(TrainConfig()).reward_max) == 0.0
+    assert math.isinf(float(cfg.default_hparams(TrainConfig(preset="official")).reward_max))
+    assert float(cfg.default_hparams(TrainConfig(env="PointSpiralMaze")).sac_adam_eps) == \
+        np.float32(1e-8)
+
+
+def test_removed_fields_and_one_constants_table():
+    assert "log_every_rounds" not in {f.name for f in dataclasses.fields(TrainConfig)}
+    with pytest.raises(TypeError):
+        TrainConfig(log_every_rounds=1)
+    assert not hasattr(sac, "ADAM_EPS")
+    # SPEC §2: Adam ε 1e-2 for U, N and both Sawyer tasks, 1e-8 for Spiral and Ant.
+    eps = {k: c.adam_eps for k, c in cfg.ENV_CONSTANTS.items()}
+    assert eps == {"PointUMaze": 1e-2, "PointNMaze": 1e-2, "PointSpiralMaze": 1e-8,
+                   "AntUMaze": 1e-8, "SawyerPegPush": 1e-2, "SawyerPegPickPlace": 1e-2}
