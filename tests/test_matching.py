@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linear_sum_assignment
 
@@ -93,7 +93,18 @@ def check_certified(c, res, tight=True):
         eps_final = float(res.info["eps_final"])
         assert bound <= k * eps_final + 8 * k * scale * 2.0**-23 + slack(c, res), (
             bound, k * eps_final)
+        # Independent of every number the solver reports: the gap to scipy's optimum is within
+        # the default tolerance (1e-4) of the row-shifted cost range, computed here from c.
+        assert gap <= independent_tolerance(c), (gap, independent_tolerance(c))
     return gap, bound
+
+
+def independent_tolerance(c: np.ndarray, tol: float = 1e-4) -> float:
+    """tol x (range of c after subtracting each row's minimum) plus float32 rounding of the sum:
+    an upper bound on the auction's scale R (R <= that range), from c alone."""
+    c64 = np.asarray(c, np.float64)
+    spread = float(np.max(c64 - c64.min(axis=1, keepdims=True)))
+    return tol * spread * 1.01 + 16 * c.shape[0] * 2.0**-23 * (np.abs(c64).max() + 1.0)
 
 
 @pytest.mark.parametrize("family", FAMILIES)
@@ -216,6 +227,8 @@ def test_brute_force(c):
         assert gap <= float(res.gap_bound) + 1e-5 * (np.abs(c).sum() + 1)
         if method == "auction":
             assert float(res.gap_bound) <= 1e-4 * float(res.info["scale"]) * 1.01 + 1e-5
+        # and against the optimum directly, whatever the solver reports
+        assert gap <= independent_tolerance(c) + 1e-5 * (np.abs(c).sum() + 1), (method, gap)
 
 
 def test_brute_force_raw_shape():
@@ -223,6 +236,90 @@ def test_brute_force_raw_shape():
         c = make("int_ties" if seed % 2 else "uniform", 3, 5, seed)
         res = M.assign_auction(c)
         assert value(c, res.cols) - brute(c) <= float(res.gap_bound) + 1e-6
+
+
+# ----- every method terminates on every shape ---------------------------------------------
+
+
+@st.composite
+def raw_small_problem(draw):
+    """Unpadded k x n (1 <= k <= n <= 3: K = 1 and K = N included) with ties, constant rows
+    or an all-constant matrix."""
+    k = draw(st.integers(1, 3))
+    n = draw(st.integers(k, 3))
+    kind = draw(st.sampled_from(["float", "ties", "const_rows", "const"]))
+    if kind == "const":
+        return np.full((k, n), draw(st.sampled_from([0.0, 0.5, -2.0])), np.float32)
+    elems = (st.integers(-2, 2).map(float) if kind == "ties"
+             else st.floats(-10, 10, allow_nan=False, width=32))
+    c = np.asarray(draw(st.lists(elems, min_size=k * n, max_size=k * n)), np.float32)
+    c = c.reshape(k, n)
+    if kind == "const_rows":
+        rows = draw(st.lists(st.booleans(), min_size=k, max_size=k))
+        c[np.asarray(rows)] = c[np.asarray(rows), :1]
+    return c
+
+
+@settings(max_examples=30, deadline=None)
+@given(raw_small_problem())
+@example(np.array([[0.5]], np.float32))
+@example(np.array([[1.0, 1.0, 1.0]], np.float32))
+@example(np.array([[2.0, 2.0], [2.0, 2.0]], np.float32))
+def test_every_method_terminates_and_is_optimal_on_small_shapes(c):
+    k, n = c.shape
+    opt = oracle(c)
+    for method in M.METHODS:
+        res = M.assign(c, method)
+        check_valid(res, k, n)
+        assert bool(res.converged) and not bool(res.capped), (method, res.report())
+        assert 0 <= int(res.iterations) <= int(res.max_iterations), method
+        gap = value(c, res.cols) - opt
+        assert gap <= independent_tolerance(c) + 1e-6 * (np.abs(c).sum() + 1), (method, gap)
+        np.testing.assert_allclose(float(res.total_cost), value(c, res.cols), rtol=1e-5,
+                                   atol=1e-5)
+
+
+def test_caps_are_reported():
+    c = make("uniform", K, N, seed=4)
+    res = M.assign(c, "sinkhorn", max_iterations=1, rounding="greedy")
+    assert bool(res.capped) and not bool(res.converged)
+    assert int(res.max_iterations) == 1 and int(res.iterations) >= 1
+    assert "hit its iteration cap" in res.report() and "NOT converged" in res.report()
+    check_valid(res, K, N)
+    assert value(c, res.cols) - oracle(c) <= float(res.gap_bound) + 1e-6
+    res = M.assign(c, "auction", max_rounds=1, fallback=False)
+    assert bool(res.capped) and int(res.iterations) == 1 and int(res.max_iterations) == 1
+    assert "hit its iteration cap (1 of at most 1)" in res.report()
+    res = M.assign(c, "auction", max_rounds=1)
+    assert bool(res.capped) and bool(res.converged) and "fallback" in res.report()
+    res = M.assign(c, "auction")
+    assert not bool(res.capped) and "stopped after" in res.report()
+
+
+def test_auction_terminates_with_traced_bad_parameters():
+    """theta = 1 never shrinks eps and a NaN eps never reaches eps_final: values that cannot
+    be checked under jit still end (the phase count is capped by max_rounds too)."""
+    c = make("uniform", K, N, seed=8)
+    solve = jax.jit(lambda c, th, e0: M.assign(c, "auction", theta=th, eps_init=e0,
+                                              max_rounds=50, fallback=False))
+    for theta, eps0 in ((1.0, 0.2), (5.0, float("nan"))):
+        res = solve(c, theta, eps0)
+        check_valid(res, K, N)
+        assert int(res.info["phases"]) <= 50 and int(res.iterations) <= 50
+        assert value(c, res.cols) - oracle(c) <= float(res.gap_bound) + 1e-6
+
+
+def test_bad_parameters_named():
+    c = make("uniform", 3, 5)
+    for kw, name in ((dict(theta=1.0), "theta"), (dict(eps_init=0.0), "eps_init"),
+                     (dict(max_rounds=0), "max_rounds"), (dict(tolerance=float("nan")),
+                                                           "tolerance")):
+        with pytest.raises(ValueError, match=f"{name}="):
+            M.assign(c, "auction", **kw)
+    with pytest.raises(ValueError, match="max_iterations=0"):
+        M.assign(c, "sinkhorn", max_iterations=0)
+    with pytest.raises(ValueError, match="max_rounds=-1"):
+        M.assign(c, "sinkhorn", max_rounds=-1)
 
 
 # ----- jit / vmap / recompiles ---------------------------------------------------------------

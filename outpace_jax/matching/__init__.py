@@ -2,7 +2,9 @@
 candidate per goal minimising the total cost, with a certificate of the distance to optimal.
 
 All backends are pure, jittable and vmappable and return an `Assignment` (cols, total_cost,
-gap_bound, converged, info):
+gap_bound, converged, iterations, max_iterations, capped, info; `report()` for a log line).
+Every method terminates on every shape from 1 x 1: its loops are capped and the result says
+whether a cap ended it:
   auction   - Bertsekas forward auction (Jacobi bids) + reverse steps, eps-scaling; certified
               gap <= K eps_final (default: 1e-4 of the cost scale). The default.
   sinkhorn  - ott-jax entropic OT on a balanced formulation; soft plan + certified rounding.

@@ -28,15 +28,34 @@ class Assignment:
 
     cols: int32 [K], distinct candidate per goal; total_cost: [] sum_i cost[i, cols[i]] (float32,
     +inf if a forbidden/invalid entry had to be used); gap_bound: [] valid upper bound on
-    total_cost - optimum, in cost units (0 for exact methods); converged: [] bool; info: dict of
-    method diagnostics (arrays), see each backend.
+    total_cost - optimum, in cost units (0 for exact methods); converged: [] bool;
+    iterations / max_iterations: [] int32, the loop iterations the method ran and its cap
+    (auction: bidding rounds, cap max_rounds; sinkhorn: Sinkhorn iterations + rounding rounds,
+    cap max_iterations + max_rounds; exact methods: K augmentations of K); capped: [] bool,
+    a cap ended the solve before its own stopping rule (the answer is then still a valid
+    assignment with a valid gap_bound, and `report()` says so); info: dict of method
+    diagnostics (arrays), see each backend.
     """
 
     cols: jax.Array
     total_cost: jax.Array
     gap_bound: jax.Array
     converged: jax.Array
+    iterations: jax.Array
+    max_iterations: jax.Array
+    capped: jax.Array
     info: dict[str, Any]
+
+    def report(self) -> str:
+        """One line for a host-side log (one unbatched result): how the solve ended."""
+        it, cap = int(self.iterations), int(self.max_iterations)
+        end = (f"hit its iteration cap ({it} of at most {cap})" if bool(self.capped)
+               else f"stopped after {it} of at most {cap} iterations")
+        state = "converged" if bool(self.converged) else "NOT converged"
+        extra = " (cap hit; solved exactly by the fallback)" if bool(
+            self.info.get("fallback_used", False)) else ""
+        return (f"{end}; {state}{extra}; total_cost={float(self.total_cost):.6g}, "
+                f"gap_bound={float(self.gap_bound):.3g}")
 
 
 def check_shape(cost: Any) -> tuple[int, int]:

@@ -19,11 +19,13 @@ eps_final = max(tolerance / K, 2^-22) (float32 cannot resolve finer price steps 
 from __future__ import annotations
 
 import functools
+import math
 from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import lax
 
@@ -105,9 +107,11 @@ def _reverse_round(cn, st: _State, lam, cols, idx, valid):
     return st._replace(p=p, obj=obj, own=own)
 
 
-def _phase_end(cn, st: _State, lam, eps_final, tol, theta):
+def _phase_end(cn, st: _State, lam, eps_final, tol, theta, max_rounds):
     """Raise unassigned prices to lambda (keeps eps-CS, tightens the dual), measure the gap,
-    pick the next eps and release the goals that violate it."""
+    pick the next eps and release the goals that violate it. The phase count is capped by
+    max_rounds too (a phase that releases nobody costs no round), and a non-finite eps ends
+    the solve, so the phase loop terminates whatever the (traced) parameters are."""
     k, n = cn.shape
     assigned_obj = st.own < k
     pt = jnp.where(assigned_obj, st.p, jnp.maximum(st.p, lam))
@@ -117,15 +121,15 @@ def _phase_end(cn, st: _State, lam, eps_final, tol, theta):
     slack = jnp.maximum(cn[jnp.arange(k), objc] + pt[objc] - v, 0.0)
     extra = jnp.sum(jnp.where(assigned_obj, 0.0, pt - lam))
     gap = jnp.where(all_in, jnp.sum(slack) + extra, jnp.inf)
-    capped = st.capped
-    done = (gap <= tol) | (st.eps <= eps_final) | capped
+    capped = st.capped | (st.phases + 1 >= max_rounds)
+    done = (gap <= tol) | (st.eps <= eps_final) | capped | ~jnp.isfinite(st.eps)
     # Dynamic schedule: divide the largest slack actually present, not the nominal eps, so
     # phases that would release nobody are skipped.
     eps_next = jnp.maximum(eps_final, jnp.minimum(st.eps, jnp.max(slack)) / theta)
     release = ~done & (slack > eps_next)
     own = st.own.at[jnp.where(release, st.obj, n)].set(k, mode="drop")
     obj = jnp.where(release, n, st.obj)
-    return st._replace(p=pt, obj=obj, own=own, gap=gap, done=done,
+    return st._replace(p=pt, obj=obj, own=own, gap=gap, done=done, capped=capped,
                        eps=jnp.where(done, st.eps, eps_next), phases=st.phases + 1)
 
 
@@ -151,6 +155,11 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
         phases=jnp.zeros(bsz, jnp.int32),
         gap=jnp.where(done0, 0.0, jnp.inf).astype(jnp.float32),
         done=done0, capped=jnp.zeros(bsz, bool))
+    if n == 1:
+        # One candidate (so K = 1): assigned from the start. Bidding would need a second-best
+        # candidate; without one the bid is +inf and the phase loop never ends.
+        return st0._replace(obj=jnp.zeros((bsz, 1), jnp.int32), own=jnp.zeros((bsz, 1), jnp.int32),
+                            gap=jnp.zeros(bsz, jnp.float32), done=jnp.ones(bsz, bool)), eps_final
     sp_rows = min(sparse, k)
     sp_cols = min(sparse, n)
     vfwd = jax.vmap(_forward_round)
@@ -219,7 +228,7 @@ def _solve_batched(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, 
         if n > k:
             st = lax.while_loop(lambda s: jnp.any(rev_active(s)), rev_body, st)
         st = st._replace(capped=st.rounds >= max_rounds)
-        new = jax.vmap(_phase_end)(cn, st, lam, eps_final, tolerance, theta)
+        new = jax.vmap(_phase_end)(cn, st, lam, eps_final, tolerance, theta, max_rounds)
         frozen = st_in.done
         return jax.tree.map(
             lambda a, b: jnp.where(frozen.reshape(frozen.shape + (1,) * (a.ndim - 1)), a, b),
@@ -250,7 +259,8 @@ def _solver(sparse: int, unroll: int):
 @partial(jax.jit, static_argnames=("sparse", "unroll"))
 def auction_solve(cn, p0, obj0, done0, eps_init, tolerance, theta, max_rounds, *, sparse=32,
                   unroll=1):
-    """Core auction on a normalised cost cn [K, N] in [0, 1] (no NaN/inf), K <= N, N >= 2.
+    """Core auction on a normalised cost cn [K, N] in [0, 1] (no NaN/inf), K <= N (N = 1: the
+    single candidate, no bidding).
 
     p0 [N] initial prices, obj0 [K] initial candidates (N = unassigned; must be consistent and
     distinct), done0 [] skip everything, eps_init / tolerance (total normalised gap) / theta /
@@ -294,7 +304,9 @@ def _auction_impl(cost, tolerance, eps_init, theta, max_rounds, init_prices, *, 
         return _core.Assignment(
             cols=cols, total_cost=_core.total_cost(pr.cs, cols),
             gap_bound=jnp.where(jnp.isfinite(pr.cs[0, 0]), 0.0, jnp.inf),
-            converged=jnp.asarray(True), info=_info_empty(pr))
+            converged=jnp.asarray(True), iterations=jnp.int32(0),
+            max_iterations=jnp.asarray(max_rounds, jnp.int32), capped=jnp.asarray(False),
+            info=_info_empty(pr))
     tol = jnp.asarray(tolerance, jnp.float32)
     if detect_degenerate:
         deg_gap = _core.quick_gap(pr.cn, pr.topk_cols, pr.topk_prices)
@@ -334,7 +346,23 @@ def _auction_impl(cost, tolerance, eps_init, theta, max_rounds, init_prices, *, 
         "n_forbidden": pr.n_forbidden, "scale": pr.scale, "prices": prices,
     }
     return _core.Assignment(cols=cols, total_cost=_core.total_cost(pr.cs, cols),
-                            gap_bound=gap, converged=converged | used_fallback, info=info)
+                            gap_bound=gap, converged=converged | used_fallback,
+                            iterations=st.rounds, max_iterations=jnp.asarray(max_rounds, jnp.int32),
+                            capped=st.capped, info=info)
+
+
+def check_params(**values) -> None:
+    """ValueError naming the first concrete auction parameter out of range (traced ones cannot
+    be checked; the loops still terminate, see `_phase_end`)."""
+    rules = {"tolerance": (lambda v: v >= 0, ">= 0"), "eps_init": (lambda v: v > 0, "> 0"),
+             "theta": (lambda v: v > 1, "> 1"), "max_rounds": (lambda v: v >= 1, ">= 1")}
+    for name, v in values.items():
+        if isinstance(v, jax.core.Tracer):
+            continue
+        x = float(np.asarray(v))  # np: under a jit trace jnp.asarray(0.2) is a tracer
+        ok, what = rules[name]
+        if not (math.isfinite(x) and ok(x)):
+            raise ValueError(f"{name}={v!r} must be finite and {what}")
 
 
 def _info_empty(pr):
@@ -361,10 +389,15 @@ def assign_auction(cost, *, tolerance=1e-4, eps_init=0.2, theta=5.0, max_rounds=
 
     info: rounds, reverse_rounds, phases, eps_final (cost units), degenerate, fallback_used,
     n_invalid (NaN/-inf entries, treated as forbidden), n_forbidden (+inf), scale, prices [N].
+    iterations = info['rounds'], max_iterations = max_rounds; capped: the round (or phase)
+    count reached max_rounds (with fallback the Hungarian answer is returned then).
     sparse, unroll: static speed knobs, same answer (see `auction_solve`).
+    Concrete parameters are checked (ValueError naming the value): tolerance >= 0, eps_init > 0,
+    theta > 1, all finite, max_rounds >= 1.
     """
     _core.check_shape(cost)
     _core.check_values(cost, validate)
+    check_params(tolerance=tolerance, eps_init=eps_init, theta=theta, max_rounds=max_rounds)
     cost = _core.as_cost(cost)
     if init_prices is not None:
         init_prices = jnp.asarray(init_prices, jnp.float32)

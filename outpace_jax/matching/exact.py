@@ -25,9 +25,16 @@ def _hungarian_impl(cost):
     # On the clipped, normalised cost: same optimum (see prepare), finite, O(1) magnitudes.
     cols = hungarian_cols(pr.cn)
     tc = _core.total_cost(pr.cs, cols)
+    return _exact_result(pr, cols, tc)
+
+
+def _exact_result(pr: _core.Prepared, cols: jax.Array, tc: jax.Array) -> _core.Assignment:
+    # Exact methods run a fixed K augmentations: never capped.
+    k = jnp.int32(cols.shape[0])
     return _core.Assignment(cols=cols, total_cost=tc,
                             gap_bound=jnp.where(jnp.isfinite(tc), 0.0, jnp.inf),
-                            converged=jnp.asarray(True), info=_exact_info(pr))
+                            converged=jnp.asarray(True), iterations=k, max_iterations=k,
+                            capped=jnp.asarray(False), info=_exact_info(pr))
 
 
 def assign_hungarian(cost, *, validate=True) -> _core.Assignment:
@@ -61,10 +68,7 @@ def _scipy_impl(cost, vmap_method="broadcast_all"):
     pr = _core.prepare(cost)
     cols = jax.pure_callback(_lsa_host, jax.ShapeDtypeStruct((k,), jnp.int32), pr.cs,
                              vmap_method=vmap_method)
-    tc = _core.total_cost(pr.cs, cols)
-    return _core.Assignment(cols=cols, total_cost=tc,
-                            gap_bound=jnp.where(jnp.isfinite(tc), 0.0, jnp.inf),
-                            converged=jnp.asarray(True), info=_exact_info(pr))
+    return _exact_result(pr, cols, _core.total_cost(pr.cs, cols))
 
 
 def assign_scipy(cost, *, validate=True, vmap_method="broadcast_all") -> _core.Assignment:

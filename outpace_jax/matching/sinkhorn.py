@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from outpace_jax.matching import _core
-from outpace_jax.matching.auction import auction_solve
+from outpace_jax.matching.auction import auction_solve, check_params
 
 __all__ = ["assign_sinkhorn", "greedy_round"]
 
@@ -90,9 +90,16 @@ def _sinkhorn_impl(cost, epsilon, threshold, tolerance, max_rounds, *, max_itera
         "n_invalid": pr.n_invalid, "n_forbidden": pr.n_forbidden,
     }
     conv = out.converged & (a_ok if use_auction else True)
+    # Both loops are capped: Sinkhorn by max_iterations (ott stops there unconverged), the
+    # rounding auction by max_rounds.
+    iters = out.n_iters.astype(jnp.int32) + (st.rounds if use_auction else 0)
+    cap = max_iterations + (jnp.asarray(max_rounds, jnp.int32) if use_auction else 0)
+    capped = ~out.converged & (out.n_iters >= max_iterations)
+    capped = capped | (st.capped if use_auction else False)
     return _core.Assignment(cols=cols, total_cost=a_cost if use_auction else g_cost,
                             gap_bound=a_gap if use_auction else g_gap,
-                            converged=conv, info=info)
+                            converged=conv, iterations=iters,
+                            max_iterations=jnp.asarray(cap, jnp.int32), capped=capped, info=info)
 
 
 def assign_sinkhorn(cost, *, epsilon=None, threshold=1e-2, max_iterations=2000,
@@ -109,11 +116,17 @@ def assign_sinkhorn(cost, *, epsilon=None, threshold=1e-2, max_iterations=2000,
     info: plan [K, N] (soft assignment, rows ~sum 1), sinkhorn_converged, sinkhorn_iterations,
     epsilon, prices [N] (= -f), greedy_* and auction_* (cols, cost, gap_bound) for both
     roundings, auction_rounds, auction_converged, n_invalid, n_forbidden.
+    iterations: Sinkhorn iterations (+ rounding rounds with 'auction'), max_iterations their
+    caps' sum; capped: Sinkhorn stopped at max_iterations unconverged, or the rounding auction
+    at max_rounds. Any shape from 1 x 1 terminates.
     """
     _core.check_shape(cost)
     _core.check_values(cost, validate)
     if rounding not in ("auction", "greedy"):
         raise ValueError(f"rounding {rounding!r}; choose 'auction' or 'greedy'")
+    if not (isinstance(max_iterations, int) and max_iterations >= 1):
+        raise ValueError(f"max_iterations={max_iterations!r} must be an int >= 1")
+    check_params(tolerance=tolerance, max_rounds=max_rounds)
     cost = _core.as_cost(cost)
     eps = None if epsilon is None else jnp.asarray(epsilon, jnp.float32)
     return _sinkhorn_impl(cost, eps, threshold, tolerance, max_rounds,
