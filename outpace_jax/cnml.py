@@ -306,7 +306,7 @@ def _check_data(state: CNMLState, data: MetaNMLData) -> MetaNMLData:
 
 
 def meta_train_step(state: CNMLState, data: MetaNMLData, rng: jax.Array,
-                    config: CNMLConfig = CNMLConfig()) -> tuple[CNMLState, dict]:
+                    config: CNMLConfig) -> tuple[CNMLState, dict]:
     """One meta-step on ``tasks_per_step`` random tasks (balanced query class, label 0/1 each
     with probability 1/2). data: pos [P, D], neg [N, D]. Returns (state, metrics)."""
     data = _check_data(state, data)
@@ -318,8 +318,7 @@ def meta_train_step(state: CNMLState, data: MetaNMLData, rng: jax.Array,
 
 
 def meta_train_epoch(state: CNMLState, data: MetaNMLData, rng: jax.Array,
-                     config: CNMLConfig = CNMLConfig(), n_points: int = 512
-                     ) -> tuple[CNMLState, dict]:
+                     config: CNMLConfig, n_points: int = 512) -> tuple[CNMLState, dict]:
     """One epoch (Alg. 2): n_points points (half positives, half negatives) × 2 labels =
     2·n_points tasks in random order, ``lax.scan`` over steps of ``tasks_per_step`` vmapped tasks.
 
@@ -488,7 +487,7 @@ class PreparedContext:
 
 
 def prepare_context(params: Params, context: Sequence[jnp.ndarray],
-                    config: CNMLConfig = CNMLConfig()) -> PreparedContext:
+                    config: CNMLConfig) -> PreparedContext:
     """Scale the pool (x [M, D] raw, y [M]) and run its unadapted trace once for ``params``."""
     cx, cy = context
     _check_dim(params, cx, "context x")
@@ -560,8 +559,7 @@ def resolve_impl(config: CNMLConfig) -> tuple[str, str]:
 
 def predict(params: Params, queries: jnp.ndarray,
             context: Sequence[jnp.ndarray] | PreparedContext, rng: jax.Array | None,
-            config: CNMLConfig = CNMLConfig(), context_idx: jnp.ndarray | None = None
-            ) -> jnp.ndarray:
+            config: CNMLConfig, context_idx: jnp.ndarray | None = None) -> jnp.ndarray:
     """p_CNML(e=1|q) [Q] for queries [Q, D] (raw, unscaled).
 
     context: (x [M, D] raw, y [M] int labels) — the finetune pool — or a ``PreparedContext``

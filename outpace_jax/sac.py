@@ -2,7 +2,7 @@
 
     state = sac.init(rng, sac.SACConfig(), obs_size, action_size, sac.SACHParams(adam_eps=1e-2))
     state, metrics = jax.jit(sac.update)(state, batch, rng)        # one critic update (+ actor …)
-    action = sac.act(state.actor_params, obs, rng, deterministic=True)
+    action = sac.act(state, obs, rng, deterministic=True)  # or (state.actor_params, …, config)
 
 `obs` everywhere is the *policy input*: the caller concatenates observation, achieved goal and
 goal (SPEC's [obs, ag, g]) and applies SPEC's input scaling before calling this module.
@@ -230,14 +230,19 @@ def act(actor, obs: jax.Array, rng: jax.Array, deterministic: bool = False,
         config: SACConfig | None = None) -> jax.Array:
     """Policy action in [−1, 1]: obs [..., O] -> [..., A].
 
-    actor: `state.actor_params` (or a whole SACState). Layer widths are read from the params;
-    `config` supplies activation and log-std bounds (default SACConfig(); a SACState brings its
-    own). deterministic (static bool): tanh(μ), as in evaluation.
+    actor: a SACState (which carries its config), or bare `state.actor_params` with their
+    `config` (activation and log-std bounds are not in the params; a default would silently
+    give another policy, so it is required). Layer widths are read from the params.
+    deterministic (static bool): tanh(μ), as in evaluation.
     """
     if isinstance(actor, SACState):
+        if config is not None and config != actor.config:
+            raise ValueError(f"config {config} differs from the SACState's own {actor.config}")
         config = actor.config
         actor = actor.actor_params
-    config = SACConfig() if config is None else config
+    elif not isinstance(config, SACConfig):
+        raise ValueError(f"sac.act on bare actor params needs their SACConfig (got "
+                         f"config={config!r}); or pass the SACState")
     if deterministic:
         mu, _ = _actor_dist(config, actor, obs)
         return jnp.tanh(mu)

@@ -174,6 +174,12 @@ def test_predict_errors():
         cnml.predict(params, jnp.asarray(q), (cx, cy[:-1]), jax.random.PRNGKey(0), cfg)
     with pytest.raises(ValueError, match="rng"):
         cnml.predict(params, jnp.asarray(q), (cx, cy), None, cfg)
+    # The config is required: its input_scale (Sawyer: 20) is not in the params, and a default
+    # would silently query the model at scale 1.
+    for fn, args in ((cnml.predict, (params, jnp.asarray(q), (cx, cy), jax.random.PRNGKey(0))),
+                     (cnml.prepare_context, (params, (cx, cy)))):
+        with pytest.raises(TypeError, match="config"):
+            fn(*args)
     with pytest.raises(ValueError, match="context_idx"):
         cnml.predict(params, jnp.asarray(q), (cx, cy), None, cfg,
                      context_idx=jnp.zeros((3, 5), jnp.int32))
@@ -314,6 +320,9 @@ def test_meta_train_step_jit_vmap_over_seeds_and_lr():
                              jax.random.PRNGKey(0), cfg)
     with pytest.raises(ValueError, match="n_points"):
         cnml.meta_train_epoch(state, data, jax.random.PRNGKey(0), cfg, n_points=3)
+    for fn in (cnml.meta_train_step, cnml.meta_train_epoch):  # no default config
+        with pytest.raises(TypeError, match="config"):
+            fn(state, data, jax.random.PRNGKey(0))
 
 
 def test_first_order_option_differs():

@@ -151,7 +151,7 @@ def test_bfloat16_compute_tracks_float32(small_state):
     and Q close to float32 (bf16 has 8 mantissa bits), and an update stays finite."""
     cfg16 = sac.SACConfig(hidden=(32, 32), compute_dtype="bfloat16")
     obs = jax.random.normal(jax.random.PRNGKey(3), (64, OBS))
-    a32 = sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True)
+    a32 = sac.act(small_state, obs, jax.random.PRNGKey(4), True)
     a16 = sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True, cfg16)
     assert a16.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(a16), np.asarray(a32), atol=3e-2)
@@ -260,3 +260,20 @@ def test_orthogonal_init_matches_lapack_qr():
         small = min(shape)
         gram = ours.T @ ours if shape[0] >= shape[1] else ours @ ours.T
         np.testing.assert_allclose(gram, 2.25 * np.eye(small), atol=1e-5)
+
+
+def test_act_requires_the_config_of_bare_params(small_state):
+    """Activation and log-std bounds are not in the params: bare params need their config, a
+    SACState brings its own (and refuses a different one)."""
+    obs = jax.random.normal(jax.random.PRNGKey(3), (4, OBS))
+    with pytest.raises(ValueError, match="needs their SACConfig"):
+        sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True)
+    with pytest.raises(ValueError, match="differs from the SACState"):
+        sac.act(small_state, obs, jax.random.PRNGKey(4), True,
+                sac.SACConfig(hidden=(32, 32), activation="tanh"))
+    a = sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True, small_state.config)
+    np.testing.assert_array_equal(a, sac.act(small_state, obs, jax.random.PRNGKey(4), True))
+    # another activation on the same params is another policy: the config matters
+    tanh = sac.act(small_state.actor_params, obs, jax.random.PRNGKey(4), True,
+                   sac.SACConfig(hidden=(32, 32), activation="tanh"))
+    assert not np.allclose(np.asarray(a), np.asarray(tanh))
