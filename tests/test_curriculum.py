@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import stats
 from scipy.optimize import linear_sum_assignment
 
 from outpace_jax import curriculum
@@ -16,8 +17,13 @@ def test_outcome_examples_laws():
     u = curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4000, 0.5, "uniform")
     n = curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4000, 0.5, "normal")
     assert u.shape == n.shape == (4000, 2)
-    assert float(jnp.max(jnp.abs(u - g[None]))) <= 0.5
-    assert abs(float(jnp.std(n - g[None])) - 0.5) < 0.03
+    du, dn = np.asarray(u - g[None], np.float64), np.asarray(n - g[None], np.float64)
+    for i in range(2):  # the laws themselves, per coordinate (KS), not only their range
+        assert stats.kstest(du[:, i], stats.uniform(-0.5, 1.0).cdf).pvalue > 1e-3
+        assert stats.kstest(dn[:, i], stats.norm(0.0, 0.5).cdf).pvalue > 1e-3
+        # the test has the power to tell them apart (and a wrong scale)
+        assert stats.kstest(du[:, i], stats.norm(0.0, du[:, i].std()).cdf).pvalue < 1e-6
+        assert stats.kstest(du[:, i], stats.uniform(-0.4, 0.8).cdf).pvalue < 1e-6
     with pytest.raises(ValueError, match="laplace"):
         curriculum.outcome_examples(jax.random.PRNGKey(0), g, 4, 0.5, "laplace")
 
@@ -103,6 +109,17 @@ def test_episode_goals_redraws_satisfied_and_clips():
     # P(|N(0, .5²)|² ≤ .25) = 1 − e^{−1/2} ≈ 0.39 per draw: after 11 draws ≈ 3e-5 remain
     assert float(jnp.mean(jnp.linalg.norm(g, axis=-1) <= 0.5)) < 0.01
     assert bool(jnp.all((g >= low[None]) & (g <= high[None])))
+    # A curriculum goal near the upper bound: the clip must trigger (P(N(0, .5²) > .2) ≈ 0.34
+    # per coordinate) and put those draws exactly on the bound, the rest untouched below it.
+    near = jnp.array([[9.8, 9.8]])
+    g = np.asarray(curriculum.episode_goals(jax.random.PRNGKey(4), near, 2000, jnp.float32(0.5),
+                                            low, high, start[:1].repeat(2000, 0), 0.5))
+    at_bound = g == 10.0
+    assert 0.28 < at_bound.mean() < 0.40 and np.all(g <= 10.0)
+    # below the bound, the draws are 9.8 + N(0, .5²) truncated at 10 (KS on the conditional law)
+    tail = stats.norm(9.8, 0.5)
+    below = g[~at_bound]
+    assert stats.kstest(below, lambda x: tail.cdf(x) / tail.cdf(10.0)).pvalue > 1e-3
 
 
 def test_explore_goals_threshold_and_softmax():
@@ -119,5 +136,11 @@ def test_explore_goals_threshold_and_softmax():
     assert np.mean(p >= 0.4) > 0.93
     g_uniform = curriculum.explore_goals(jax.random.PRNGKey(0), ag, p_fn, 2.5, 10, low, high,
                                          jnp.asarray(False))
-    assert abs(float(jnp.mean(g_uniform))) < 0.15
-    assert bool(jnp.all(jnp.abs(g_uniform) <= 2.5))
+    assert stats.kstest(np.asarray(g_uniform[:, 0], np.float64),
+                        stats.uniform(-2.5, 5.0).cdf).pvalue > 1e-3
+    # ag next to the upper bound: U(±2.5) around 9 is clipped at 10 with probability 0.3
+    g_clip = np.asarray(curriculum.explore_goals(jax.random.PRNGKey(1), ag + 9.0, p_fn, 2.5, 10,
+                                                 low, high, jnp.asarray(False)))[:, 0]
+    at_bound = g_clip == 10.0
+    assert 0.26 < at_bound.mean() < 0.34 and np.all(g_clip <= 10.0)
+    assert stats.kstest(g_clip[~at_bound], stats.uniform(6.5, 3.5).cdf).pvalue > 1e-3

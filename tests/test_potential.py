@@ -91,9 +91,13 @@ def test_lipschitz_penalty_keeps_steps_near_bound(trained):
     # The penalty is soft: at the optimum a step overshoots b by the slack at which the
     # quadratic penalty's pull (2λε per pair) balances the push of the states behind it toward
     # the goal, at most ~(N − 1)/(2λ) and typically half of it — an absolute excess, not ∝ b.
+    # The penalty is zero below b, so nothing pulls a step back before it reaches b: the median
+    # step lies above b by a positive part of the slack, the same absolute excess for b = 1 and
+    # b = 0.1 (measured: 0.050 and 0.049 with slack 0.1). A lower bound of b − slack would be
+    # vacuous at b = 0.1 (it is 0).
     slack = (N - 1) / (4 * float(st.hparams.lam))
     med = np.median(gaps)
-    assert bound - slack < med < bound + slack, (med, bound, slack)
+    assert bound + 0.2 * slack < med < bound + slack, (med, bound, slack)
     assert np.quantile(gaps, 0.9) < bound + 2 * slack
 
 

@@ -170,9 +170,22 @@ def test_clipped_temperature_rule():
     st = sac.init(jax.random.PRNGKey(9), cfg, OBS, A, hp)
     batch = _batch(jax.random.PRNGKey(10))
     st2, m = jax.jit(sac.update)(st, batch, jax.random.PRNGKey(11))
-    gap = float(m["entropy"]) - (-A)  # mean(−log π) − H̄
+    # The expected α from a float64 numpy closed form of the tanh-Gaussian log-density, on the
+    # same actor input and the same reparameterisation noise (update splits its key into
+    # critic and actor keys; the actor draws N(0, 1) of the action's shape).
+    _, k_actor = jax.random.split(jax.random.PRNGKey(11))
+    eps = np.asarray(jax.random.normal(k_actor, batch.action.shape, jnp.float32), np.float64)
+    out = _np_mlp(st.actor_params, np.asarray(batch.obs, np.float64))
+    mu, raw = out[:, :A], out[:, A:]
+    log_std = -10.0 + 0.5 * 12.0 * (np.tanh(raw) + 1.0)  # SPEC: log σ ∈ [−10, 2]
+    u = mu + np.exp(log_std) * eps
+    log_pi = np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)
+                    - np.log(1.0 - np.tanh(u) ** 2), axis=-1)
+    gap = np.mean(-log_pi) - (-A)  # mean(−log π) − H̄, target entropy −|A|
     want = min(max(0.3 - 0.1 * gap, 1e-3), 0.5)
+    assert 1e-3 < want < 0.5  # the clip does not hide the entropy term
     assert float(st2.alpha) == pytest.approx(want, rel=1e-5)
+    assert float(m["entropy"]) == pytest.approx(np.mean(-log_pi), rel=1e-4)
 
 
 def test_bad_batch_raises(small_state):
