@@ -100,8 +100,10 @@ class _Rollouts:
         env = env or self.env(name)
 
         @jax.jit
-        def run(rng, goals, actions, scripted, wps):
-            state = jax.vmap(env.reset_with_goal)(jax.random.split(rng, goals.shape[0]), goals)
+        def run(rng, goals, actions, scripted, wps, keys=None):
+            # keys [E]: per-env reset keys (default: split(rng, E)), so a test can permute them
+            keys = jax.random.split(rng, goals.shape[0]) if keys is None else keys
+            state = jax.vmap(env.reset_with_goal)(keys, goals)
             idx = jnp.zeros(goals.shape[0], jnp.int32)
 
             def body(carry, a_open):
@@ -354,12 +356,54 @@ def test_driving_into_walls_never_crosses_them(name, ro):
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_determinism_bit_identical(name, ro):
+def test_env_in_batch_equals_env_alone(name, ro):
+    """Env i of the batch of E = 256 against env i stepped alone (no vmap, one env at a time)
+    and against env i at another row of a shuffled batch: no env's state leaks into another's.
+
+    Stepped alone, XLA compiles other code than for the batch, so contact solves round
+    differently in the last bit, and a wall reflection turns a 1-ulp difference into another
+    path: the scripted rows (corridor centre lines) keep bit-identical positions and success
+    over the whole episode (their small contact velocities differ by ≈ 1e-11), the wall-bound
+    ones agree until their first contacts (measured: first difference of 1 ulp at step 6). A shuffled batch runs the same program: there every row must be
+    bit-identical after the shuffle is undone."""
     args, (_, ag, succ, obs) = ro.main(name)
-    _, ag2, succ2, obs2 = jax.device_get(ro.fn(name)(*args))
-    np.testing.assert_array_equal(ag, ag2)
-    np.testing.assert_array_equal(obs, obs2)
-    np.testing.assert_array_equal(succ, succ2)
+    key, goals, acts, scripted, wps = args
+    env = ro.env(name)
+    idx = np.array([0, E // 2 - 1, E // 2, E - 1])  # two scripted, two open-loop rows
+
+    def one(xs):
+        k, g, a, s, w = xs
+        state = env.reset_with_goal(k, g)
+
+        def body(carry, a_open):
+            st, i = carry
+            a_wp, i = _waypoint_action(st.obs, i, w)
+            st = env.step(st, jnp.where(s, a_wp, a_open))
+            return (st, i), (st.info["achieved_goal"], st.info["success"], st.obs)
+
+        return jax.lax.scan(body, (state, jnp.zeros((), jnp.int32)), a)[1]
+
+    alone = jax.jit(lambda *xs: jax.lax.map(one, xs))  # lax.map: the unbatched program per env
+    keys = jax.random.split(key, E)
+    ag1, succ1, obs1 = jax.device_get(alone(keys[idx], goals[idx],
+                                            jnp.swapaxes(acts[:, idx], 0, 1), scripted[idx],
+                                            wps[idx]))
+    ag_b, obs_b = np.swapaxes(ag[:, idx], 0, 1), np.swapaxes(obs[:, idx], 0, 1)
+    np.testing.assert_array_equal(ag1[:2], ag_b[:2])
+    np.testing.assert_allclose(obs1[:2], obs_b[:2], rtol=0, atol=1e-6)  # contact velocities
+    np.testing.assert_array_equal(succ1[:2], np.swapaxes(succ[:, idx[:2]], 0, 1))
+    np.testing.assert_allclose(ag1[2:, :5], ag_b[2:, :5], rtol=0, atol=1e-5)
+    assert np.any(succ1[:2] > 0) and not np.array_equal(obs1[0], obs1[-1])  # rows really differ
+
+    # The same program on a shuffled batch: row i now sits at row perm⁻¹(i) among other envs.
+    perm = np.random.default_rng(0).permutation(E)
+    run = ro.fn(name)
+    out = jax.device_get(run(key, goals[perm], acts[:, perm], scripted[perm], wps[perm],
+                             keys=keys[perm]))
+    inv = np.argsort(perm)
+    np.testing.assert_array_equal(out[1][:, inv], ag)
+    np.testing.assert_array_equal(out[3][:, inv], obs)
+    np.testing.assert_array_equal(out[2][:, inv], succ)
 
 
 @pytest.mark.parametrize("name", NAMES)
