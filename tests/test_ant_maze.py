@@ -87,9 +87,17 @@ def gait_traj(env, reset_fn, rollout):
 
 
 @pytest.fixture(scope="module")
-def wall_traj(env, reset_fn, rollout):
+def wall_traj(env, wall_traj_inputs, rollout):
+    """(goals [E, 2], traj) of `wall_traj_inputs`."""
+    state, acts = wall_traj_inputs
+    return np.asarray(state.info["goal"]), rollout(state, acts)
+
+
+@pytest.fixture(scope="module")
+def wall_traj_inputs(env, reset_fn):
     """Random starts all over the free space thrown at the walls (1–5 units/s), random goals,
-    uniform actions in envs 1–7 and bang-bang in 8–15; env 0 starts from a NaN state."""
+    uniform actions in envs 1–7 and bang-bang in 8–15; env 0 starts from a NaN state.
+    Returns (state [E], actions [T, E, 8])."""
     rng = np.random.default_rng(7)
     layout = MazeLayout.parse(U_MAZE)
     xy = []
@@ -108,7 +116,7 @@ def wall_traj(env, reset_fn, rollout):
     state = state.replace(pipeline_state=ps.replace(qpos=qpos, qvel=qvel))
     acts = rng.uniform(-1, 1, (T, E, 8)).astype(np.float32)
     acts[:, 8:] = np.sign(acts[:, 8:])
-    return goals, rollout(state, jnp.asarray(acts))
+    return state, jnp.asarray(acts)
 
 
 def native_reference(seeds, horizon: int = T) -> dict[str, np.ndarray]:
@@ -253,16 +261,30 @@ def test_gait_matches_native_reference(gait_traj):
     assert_matches_native_gait(gait_traj[1])
 
 
-def test_determinism(env, reset_fn, rollout, gait_traj):
-    state, traj = gait_traj
-    goals = jnp.tile(env.final_goal[None, :], (E, 1))
-    state2 = reset_fn(_keys(0), goals)
-    jax.tree.map(np.testing.assert_array_equal, state, state2)
-    acts = jnp.tile(jnp.asarray(gait())[:, None, :], (1, E, 1))
-    again = rollout(state2, acts)
-    jax.tree.map(np.testing.assert_array_equal, traj, again)
-    other = reset_fn(_keys(1), goals)
-    assert not np.allclose(np.asarray(other.obs), np.asarray(state.obs))
+def test_env_in_batch_equals_env_in_other_batch(env, rollout, wall_traj_inputs, wall_traj,
+                                                gait_traj):
+    """No env's state leaks into another's: a batch whose rows 0–7 come from the wall batch
+    (random starts, goals and actions; env 0 starts from NaN and is reset inside `step`) and
+    rows 8–15 from the gait batch reproduces both, row for row, bit for bit.
+
+    Rows keep their positions: XLA's CPU kernels round a row's arithmetic differently at
+    another position in the batch (measured: a shuffled batch differs by 1 ulp from step 0,
+    and the ant's contacts make that chaotic), and stepping one env without vmap compiles
+    other code again; at a fixed position only the other rows' contents change."""
+    w_state, w_acts = wall_traj_inputs
+    g_state, g_traj = gait_traj
+    _, w_traj = wall_traj
+    top = np.arange(E) < E // 2
+    mixed = jax.tree.map(
+        lambda a, b: jnp.where(top.reshape((E,) + (1,) * (a.ndim - 1)), a, b), w_state, g_state)
+    g_acts = jnp.tile(jnp.asarray(gait())[:, None, :], (1, E, 1))
+    acts = jnp.where(top[None, :, None], w_acts, g_acts)
+    out = rollout(mixed, acts)
+    for k in w_traj:
+        np.testing.assert_array_equal(out[k][:, top], w_traj[k][:, top], err_msg=k)
+        np.testing.assert_array_equal(out[k][:, ~top], g_traj[k][:, ~top], err_msg=k)
+    assert out["nan_physics"][-1, 0] == 1.0  # the NaN env was there, and reset alone
+    assert not np.allclose(w_traj["obs"][-1, ~top], g_traj["obs"][-1, ~top])  # rows differ
 
 
 def test_torso_stays_in_free_space(wall_traj):

@@ -364,8 +364,9 @@ def test_env_in_batch_equals_env_alone(name, ro):
     differently in the last bit, and a wall reflection turns a 1-ulp difference into another
     path: the scripted rows (corridor centre lines) keep bit-identical positions and success
     over the whole episode (their small contact velocities differ by ≈ 1e-11), the wall-bound
-    ones agree until their first contacts (measured: first difference of 1 ulp at step 6). A shuffled batch runs the same program: there every row must be
-    bit-identical after the shuffle is undone."""
+    ones agree until their first contacts (measured: first difference of 1 ulp at step 6).
+    A shuffled batch runs the same program: there every row must be bit-identical after the
+    shuffle is undone."""
     args, (_, ag, succ, obs) = ro.main(name)
     key, goals, acts, scripted, wps = args
     env = ro.env(name)

@@ -203,11 +203,17 @@ def test_reset_law(env):
     np.testing.assert_array_equal(np.asarray(st.pipeline_state.ctrl)[:, :3], hand0)
 
 
-def test_determinism(rollout_fn, batch):
+def test_env_in_batch_equals_env_in_other_batch(rollout_fn, batch):
+    """Env i of the batch equals env i moved to another row of a shuffled batch, bit for bit
+    (the same compiled program, so the same rounding): no env's state leaks into another's."""
     keys, out = batch
-    again = jax.tree.map(np.asarray, rollout_fn(keys, jnp.asarray(GOALS), jnp.asarray(MODES)))
+    perm = np.array([5, 2, 7, 0, 3, 6, 1, 4])
+    again = jax.tree.map(np.asarray, rollout_fn(keys[perm], jnp.asarray(GOALS[perm]),
+                                                jnp.asarray(MODES[perm])))
+    inv = np.argsort(perm)
     for a, b in zip(out, again, strict=True):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(b[inv], a)
+    assert not np.allclose(out[2][0], out[2][2])  # rows really differ
 
 
 def test_success_at_radius(env):
