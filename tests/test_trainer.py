@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from outpace_jax import checkpoint
+from outpace_jax import checkpoint, curriculum
 from outpace_jax.config import TrainConfig, resolve
 from outpace_jax.trainer import Program, Runner, make_env, schedule
 
@@ -86,8 +86,30 @@ def run_rounds(runner, state, rounds):
 
 def test_rounds_run_and_resume_bit_identical(runner, tmp_path):
     prog = runner.program
+    # Host copies of what is compared across rounds (train_round donates its input state).
+    snap = lambda s: jax.device_get((s.potential.params, s.sac.actor_params,
+                                     s.sac.critic_params, s.goals, s.pool))
     state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
-    state, ms = run_rounds(runner, state, [0, 1])
+    s_init = snap(state)
+    state, ms0 = run_rounds(runner, state, [0])
+    s0 = snap(state)
+    state, ms1 = run_rounds(runner, state, [1])
+    s1 = snap(state)
+    ms = ms0 + ms1
+    # Round 1 proposes from the pool that round 0 filled: every goal is one of its candidate
+    # states (of a trajectory that moved), not a made-up point.
+    pool0 = s0[4]
+    cands = np.asarray(curriculum.candidate_states(pool0, prog.candidate_stride))
+    cands = cands[np.asarray(pool0.valid)].reshape(-1, cands.shape[-1])
+    assert not np.array_equal(s1[3], s0[3])
+    for g in s1[3]:
+        assert np.any(np.all(cands == g[None], axis=-1)), g
+    # f_φ trains in round 0, SAC (after the seed steps) in round 1: their parameters move then.
+    moved = lambda a, b: any(not np.array_equal(x, y) for x, y in
+                             zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+    assert moved(s_init[0], s0[0])
+    assert not moved(s_init[1], s0[1])
+    assert moved(s0[1], s1[1]) and moved(s0[2], s1[2])
     # round 0: random actions and f_φ; round 1: SAC updates and the first meta-NML epoch
     assert "f/loss" in ms[0] and "sac/critic_loss" not in ms[0]
     assert "sac/critic_loss" in ms[1] and "cnml/meta_loss" in ms[1]
