@@ -2,15 +2,16 @@
 
     state = sac.init(rng, sac.SACConfig(), obs_size, action_size, sac.SACHParams(adam_eps=1e-2))
     state, metrics = jax.jit(sac.update)(state, batch, rng)        # one critic update (+ actor …)
-    action = sac.act(state.actor_params, obs, rng, deterministic=True)
+    action = sac.act(state, obs, rng, deterministic=True)  # or (state.actor_params, …, config)
 
 `obs` everywhere is the *policy input*: the caller concatenates observation, achieved goal and
 goal (SPEC's [obs, ag, g]) and applies SPEC's input scaling before calling this module.
 
 Reference constants: 3×512 ReLU actor and twin critics, orthogonal init (gain 1, zero bias),
 tanh-squashed Gaussian with log σ = min + ½(max − min)(tanh(raw) + 1) ∈ [−10, 2], γ 0.99,
-Adam lr 1e-4 (per-env eps: `ADAM_EPS`), batch 512, actor / temperature / soft-target (τ 0.01)
-updates every 2 critic updates, α_init 0.3, target entropy −|A|.
+Adam lr 1e-4 (per-env eps: `config.ENV_CONSTANTS[env].adam_eps`, the one table of per-env
+constants), batch 512, actor / temperature / soft-target (τ 0.01) updates every 2 critic updates,
+α_init 0.3, target entropy −|A|.
 
 Temperature (`SACConfig.temperature_rule`):
 - "sac" (paper, default): Adam on log α with loss mean(log α · sg(−log π − H̄)).
@@ -44,7 +45,6 @@ import optax
 from outpace_jax.networks import MLP
 
 __all__ = [
-    "ADAM_EPS",
     "SACConfig",
     "SACHParams",
     "SACState",
@@ -57,16 +57,6 @@ __all__ = [
     "critic_target",
     "q_values",
 ]
-
-# SPEC §2: Adam eps per env (the paper's env-specific table).
-ADAM_EPS: dict[str, float] = {
-    "PointUMaze": 1e-2,
-    "PointNMaze": 1e-2,
-    "PointSpiralMaze": 1e-8,
-    "AntUMaze": 1e-8,
-    "SawyerPegPush": 1e-2,
-    "SawyerPegPickPlace": 1e-2,
-}
 
 _TEMPERATURE_RULES = ("sac", "clipped")
 
@@ -115,7 +105,7 @@ class SACHParams:
 
     lr: float = 1e-4  # actor and critic Adam learning rate
     alpha_lr: float = 1e-4  # Adam lr on log α ("sac" rule)
-    adam_eps: float = 1e-8  # SPEC: 1e-2 for U, N, Sawyer; 1e-8 Spiral, Ant (see ADAM_EPS)
+    adam_eps: float = 1e-8  # SPEC: 1e-2 for U, N, Sawyer; 1e-8 Spiral, Ant (config.ENV_CONSTANTS)
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     gamma: float = 0.99
@@ -240,14 +230,19 @@ def act(actor, obs: jax.Array, rng: jax.Array, deterministic: bool = False,
         config: SACConfig | None = None) -> jax.Array:
     """Policy action in [−1, 1]: obs [..., O] -> [..., A].
 
-    actor: `state.actor_params` (or a whole SACState). Layer widths are read from the params;
-    `config` supplies activation and log-std bounds (default SACConfig(); a SACState brings its
-    own). deterministic (static bool): tanh(μ), as in evaluation.
+    actor: a SACState (which carries its config), or bare `state.actor_params` with their
+    `config` (activation and log-std bounds are not in the params; a default would silently
+    give another policy, so it is required). Layer widths are read from the params.
+    deterministic (static bool): tanh(μ), as in evaluation.
     """
     if isinstance(actor, SACState):
+        if config is not None and config != actor.config:
+            raise ValueError(f"config {config} differs from the SACState's own {actor.config}")
         config = actor.config
         actor = actor.actor_params
-    config = SACConfig() if config is None else config
+    elif not isinstance(config, SACConfig):
+        raise ValueError(f"sac.act on bare actor params needs their SACConfig (got "
+                         f"config={config!r}); or pass the SACState")
     if deterministic:
         mu, _ = _actor_dist(config, actor, obs)
         return jnp.tanh(mu)
