@@ -245,11 +245,14 @@ class AntUMaze(GoalEnv):
     def __init__(self, config: AntUMazeConfig = AntUMazeConfig()):
         self.config = config
         self.mj_model = mujoco.MjModel.from_xml_string(ant_maze_xml(config))
-        self.sys = mjx.put_model(self.mj_model, impl=config.impl)
+        # A local device (MJX's default for either impl in one process): its default,
+        # jax.devices()[0], is another process's in a multi-process sweep.
+        self.sys = mjx.put_model(self.mj_model, impl=config.impl, device=jax.local_devices()[0])
         mj_data = mujoco.MjData(self.mj_model)
         mujoco.mj_forward(self.mj_model, mj_data)
         pool = dict(naconmax=config.naconmax, njmax=config.njmax) if config.impl == "warp" else {}
-        self._data0 = mjx.put_data(self.mj_model, mj_data, impl=config.impl, **pool)
+        self._data0 = mjx.put_data(self.mj_model, mj_data, impl=config.impl,
+                                   device=jax.local_devices()[0], **pool)
         self._qpos0 = jnp.asarray(self.mj_model.qpos0, jnp.float32)
         self.spec = GoalEnvSpec(
             name="AntUMaze",

@@ -224,8 +224,10 @@ class PointMazeEnv(base.GoalEnv):
         )
         self.mjcf = build_mjcf(self.layout, config)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
-        self.sys = mjx.put_model(self.mj_model, impl="jax")
-        self._data0 = mjx.make_data(self.sys)
+        # A local device: MJX's default, jax.devices()[0], is another process's in a
+        # multi-process sweep.
+        self.sys = mjx.put_model(self.mj_model, impl="jax", device=jax.local_devices()[0])
+        self._data0 = mjx.make_data(self.sys, device=jax.local_devices()[0])
         lines = self.layout.wall_lines(config.wall_radius)
         self._line_centre = jnp.asarray(lines.centre)
         self._line_normal = jnp.asarray(lines.normal)

@@ -391,9 +391,12 @@ class SawyerPegEnv(base.GoalEnv):
         )
         self.mjcf = build_mjcf(config)
         self.mj_model = mujoco.MjModel.from_xml_string(self.mjcf)
-        self.sys = mjx.put_model(self.mj_model, impl="jax")
+        # A local device: MJX's default, jax.devices()[0], is another process's in a
+        # multi-process sweep.
+        self.sys = mjx.put_model(self.mj_model, impl="jax", device=jax.local_devices()[0])
         self.mj_data0 = settled_state(self.mj_model, config.settle_steps)
-        self._data0 = mjx.put_data(self.mj_model, self.mj_data0, impl="jax")
+        self._data0 = mjx.put_data(self.mj_model, self.mj_data0, impl="jax",
+                                   device=jax.local_devices()[0])
         self._peg_body = self.mj_model.body("peg").id
         self._peg_geoms = np.nonzero(self.mj_model.geom_bodyid == self._peg_body)[0]
         self._peg_sites = np.nonzero(self.mj_model.site_bodyid == self._peg_body)[0]
