@@ -15,7 +15,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-__all__ = ["CheckpointError", "latest", "restore", "save"]
+__all__ = ["CheckpointError", "latest", "latest_meta", "restore", "save"]
 
 
 class CheckpointError(RuntimeError):
@@ -33,8 +33,9 @@ def save(run_dir: str, step: int, state: Any, meta: dict) -> str:
     path = os.path.join(root, str(step))
     with ocp.StandardCheckpointer() as ckpt:
         ckpt.save(path, state, force=True)
-    with open(path + ".json", "w") as f:
-        json.dump(meta, f, indent=1, default=str)
+    if jax.process_index() == 0:  # every process of a multi-process run holds the same meta
+        with open(path + ".json", "w") as f:
+            json.dump(meta, f, indent=1, default=str)
     return path
 
 
@@ -46,6 +47,15 @@ def latest(run_dir: str) -> int | None:
     steps = [int(d) for d in os.listdir(root)
              if d.isdigit() and os.path.isfile(os.path.join(root, d + ".json"))]
     return max(steps) if steps else None
+
+
+def latest_meta(run_dir: str) -> dict | None:
+    """Host metadata of the latest checkpoint under run_dir, or None."""
+    step = latest(run_dir)
+    if step is None:
+        return None
+    with open(os.path.join(_root(run_dir), f"{step}.json")) as f:
+        return json.load(f)
 
 
 def restore(run_dir: str, target: Any, step: int | None = None) -> tuple[Any, dict]:
