@@ -7,6 +7,14 @@ all visible devices. A grid over structural fields (network sizes, env, num_envs
 sequence of such programs. Writes
 one run directory per member, `summary.csv`/`summary.md` (final success, steps to 0.9,
 wall-clock, failed members) and `curves.png` (mean ± std over seeds per setting).
+
+Across processes (hosts), the same command on every process plus
+`--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed`, which takes
+them from the cluster: SLURM, Open MPI, …): the member axis is sharded over all processes'
+devices, each process writes the run directories (and its part of each checkpoint) of the
+members its devices hold, process 0 the summary and the curves. --out must be a directory every
+process sees (a shared filesystem). The files are those of a one-process sweep, so such a sweep
+can be resumed, read and plotted on one machine.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from experiments.train import Args as TrainArgs
@@ -41,23 +50,45 @@ class Args(TrainArgs):
     members: Literal["vmap", "map"] = "vmap"
     """How the program loops over members: "vmap" (fast) or "map" (each member bit for bit
     its seed alone on CPU, with XLA_FLAGS=--xla_cpu_max_isa=AVX; see trainer.over_members)."""
+    coordinator: str | None = None
+    """HOST:PORT of process 0 in a sweep over several processes (hosts)."""
+    num_processes: int | None = None
+    process_id: int | None = None
+    distributed: bool = False
+    """Join a multi-process sweep with what --coordinator/--num-processes/--process-id leave
+    unset taken from the cluster (SLURM, Open MPI, TPU, JAX_COORDINATOR_ADDRESS, …)."""
+    init_timeout_s: int = 300  # how long to wait for every process to connect
+    heartbeat_timeout_s: int = 100
+    """A process silent this long counts as dead: the coordination service names it and stops
+    the others."""
+    shutdown_timeout_s: int = 300  # how long a finished process waits for the others at exit
+    sync_timeout_s: int = 1800
+    """How long a process waits for the others to finish a round (the slowest one's compile
+    included) before the sweep stops with an error."""
 
 
 def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                 resume: bool = False, progress: bool = True, members: str = "vmap",
-                time_limit_s: float | None = None) -> list[dict]:
-    """One program: all members of `settings × seeds`; returns one summary row per member.
-    time_limit_s: stop after this much wall-clock (checkpoint, final eval, summary rows) so a
-    time-boxed sweep still ends with results and can be resumed."""
+                time_limit_s: float | None = None, sync_timeout_s: int = 1800) -> list[dict]:
+    """One program: all members of `settings × seeds`; returns one summary row per member
+    (every member's, on every process). Each process writes the run directories of the members
+    its devices hold. time_limit_s: stop after this much wall-clock (checkpoint, final eval,
+    summary rows) so a time-boxed sweep still ends with results and can be resumed.
+    sync_timeout_s: how long to wait for the other processes at the end of a round."""
     program = Program(config)
-    mems = sw.members(seeds, settings, jax.device_count(), first_seed=config.seed)
+    pad_to = None
+    if resume and (saved := checkpoint.latest_meta(out)) is not None:
+        pad_to = saved.get("members")  # padded for the device count it ran on
+    mems = sw.members(seeds, settings, jax.device_count(), first_seed=config.seed,
+                      pad_to=pad_to)
     sharding = sw.member_sharding(len(mems))
+    mine = set(sw.local_members(sharding, len(mems)))
     runner = Runner(program, batched=True, sharding=sharding, members=members)
     hp = sw.stack_hparams(program.default_hparams(), mems)
     keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
     one_hp = jax.tree.map(lambda x: x[0], hp)
     sw.check_memory(sw.state_bytes(program.init, keys[0], one_hp), len(mems))
-    keys, hp = jax.device_put((keys, hp), sharding)
+    keys, hp = sw.put_members((keys, hp), sharding)
     t0 = time.time()
     state = runner.init(keys, hp)
     start = 0
@@ -67,25 +98,32 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         start, failed = meta["round"], np.asarray(meta["failed"], bool)
     dirs = [os.path.join(out, m.name) for m in mems]
     logs = []
-    for m, d in zip(mems, dirs, strict=True):
+    for i, (m, d) in enumerate(zip(mems, dirs, strict=True)):
+        if m.padding or i not in mine:
+            logs.append(None)
+            continue
         os.makedirs(d, exist_ok=True)
-        if not m.padding:
-            with open(os.path.join(d, "config.json"), "w") as f:
-                json.dump({**dataclasses.asdict(config), "seed": m.seed,
-                           "hparams": dict(m.overrides)}, f, indent=1)
-        logs.append(None if m.padding else Logger(d, resume))
+        with open(os.path.join(d, "config.json"), "w") as f:
+            json.dump({**dataclasses.asdict(config), "seed": m.seed,
+                       "hparams": dict(m.overrides)}, f, indent=1)
+        logs.append(Logger(d, resume))
     per_round = config.num_envs * program.T
     n_rounds = -(-config.total_env_steps // per_round)
-    bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not progress)
+    lead = jax.process_index() == 0
+    bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not (progress and lead))
     success = np.full(len(mems), np.nan)
     reached = np.full(len(mems), np.nan)  # env steps at first eval success ≥ 0.9
     last_ckpt = start * per_round
+    padding = np.array([m.padding for m in mems])
     for r in range(start, n_rounds):
         state, metrics = runner.train_round(state, schedule(config, r))
-        host = {k: np.asarray(v) for k, v in metrics.items()}
+        # Every member's numbers on every process: `failed` (checkpointed) and the summary
+        # need all of them; each process then writes only its own members' files.
+        host = _gathered({**metrics, "goals": state.goals}, f"{out} round {r}",
+                         sync_timeout_s)
+        goals = host.pop("goals")
         steps = (r + 1) * per_round
         wall = time.time() - t0
-        goals = np.asarray(state.goals)
         for i, log in enumerate(logs):
             row = {k: float(v[i]) for k, v in host.items()}
             # A member whose numbers went non-finite is marked failed; the others go on.
@@ -97,31 +135,53 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             if log is not None:
                 log.write({"round": r, "env_steps": steps, "wall_s": wall, **row,
                            "failed": bool(failed[i]), "goals": goals[i].round(3).tolist()})
-        live = ~failed & ~np.array([m.padding for m in mems])
+        live = ~failed & ~padding
         bar.update(1)
         bar.set_postfix(steps=steps, success=f"{np.nanmean(np.where(live, success, np.nan)):.2f}",
                         failed=int(failed.sum()))
-        out_of_time = time_limit_s is not None and time.time() - t0 > time_limit_s
+        # Process 0's clock decides, so that every process stops after the same round.
+        out_of_time = time_limit_s is not None and bool(multihost_utils.broadcast_one_to_all(
+            np.bool_(time.time() - t0 > time_limit_s)))
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
-            checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist()})
+            checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist(),
+                                                "members": len(mems)})
             last_ckpt = steps
         if out_of_time:
-            print(f"time limit {time_limit_s:.0f} s reached after {steps:,} env steps per "
-                  f"member; resume with --resume {out}")
+            if lead:
+                print(f"time limit {time_limit_s:.0f} s reached after {steps:,} env steps per "
+                      f"member; resume with --resume {out}")
             break
     bar.close()
-    final = {k: np.asarray(v) for k, v in runner.evaluate(state).items()}
+    final = _gathered(runner.evaluate(state), f"{out} final", sync_timeout_s)
     wall = time.time() - t0
     rows = []
     for i, (m, log) in enumerate(zip(mems, logs, strict=True)):
-        if log is None:
+        if m.padding:
             continue
-        log.close()
+        if log is not None:
+            log.close()
         rows.append({"member": m.name, "setting": m.setting, "seed": m.seed,
                      "final_success": float(final["eval/success_rate"][i]),
                      "steps_to_0.9": None if np.isnan(reached[i]) else int(reached[i]),
                      "wall_s": round(wall, 1), "failed": bool(failed[i]), "dir": dirs[i]})
+    # Process 0 reads every member's metrics for the curves: all files closed first.
+    sw.barrier(f"{out} run directories written", sync_timeout_s)
     return rows
+
+
+def _gathered(tree, name: str, timeout_s: int) -> dict:
+    """`sw.gather`, with the error of a process that lost the others saying so. The
+    coordination service then names the dead process and stops this one (within the
+    heartbeat timeout) as this error unwinds."""
+    try:
+        return sw.gather(tree, name, timeout_s)
+    except jax.errors.JaxRuntimeError as e:
+        if jax.process_count() == 1:
+            raise
+        raise RuntimeError(
+            f"sweep process {jax.process_index()} of {jax.process_count()}: gathering the "
+            f"members' metrics ({name}) failed, so another process of this sweep has died, "
+            f"hangs or is unreachable; jax's coordination service names it: {e}") from e
 
 
 def aggregate(out: str, rows: list[dict]) -> None:
@@ -168,30 +228,42 @@ def aggregate(out: str, rows: list[dict]) -> None:
 
 def main() -> None:
     args = tyro.cli(Args)
+    if args.distributed or any(x is not None for x in (args.coordinator, args.num_processes,
+                                                        args.process_id)):
+        sw.init_distributed(args.coordinator, args.num_processes, args.process_id,
+                            init_timeout_s=args.init_timeout_s,
+                            heartbeat_timeout_s=args.heartbeat_timeout_s,
+                            shutdown_timeout_s=args.shutdown_timeout_s)
+    lead = jax.process_index() == 0
+    say = print if lead else (lambda *a, **k: None)
     base = config_of(args)
+    if args.resume is None and args.out is None and jax.process_count() > 1:
+        raise ValueError("a sweep over several processes needs --out (one directory for all)")
     out = args.resume or args.out or os.path.join(
         "runs", f"sweep-{base.env}-{time.strftime('%Y%m%d-%H%M%S')}")
     programs, settings = sw.split_grid(sw.parse_grid(list(args.grid)))
     if len(programs) > 1:
-        print(f"{len(programs)} structural settings ({', '.join(map(str, programs))}): they "
-              "change the program's shapes, so they run one after another")
+        say(f"{len(programs)} structural settings ({', '.join(map(str, programs))}): they "
+            "change the program's shapes, so they run one after another")
     rows = []
     for i, overrides in enumerate(programs):
         config = dataclasses.replace(base, **overrides)
         sub = out if len(programs) == 1 else os.path.join(out, f"program{i}")
-        print(f"program {i}: {overrides or 'base config'} × {len(settings)} settings × "
-              f"{args.seeds} seeds on {jax.device_count()} device(s) → {sub}")
+        say(f"program {i}: {overrides or 'base config'} × {len(settings)} settings × "
+            f"{args.seeds} seeds on {jax.device_count()} device(s) of {jax.process_count()} "
+            f"process(es) → {sub}")
         prog_rows = run_program(config, settings, args.seeds, sub,
                                 resume=args.resume is not None, time_limit_s=args.time_limit_s,
-                                members=args.members)
+                                members=args.members, sync_timeout_s=args.sync_timeout_s)
         for r in prog_rows:
             r["setting"] = "-".join(filter(None, [
                 "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))
         rows += prog_rows
-    os.makedirs(out, exist_ok=True)
-    aggregate(out, rows)
-    with open(os.path.join(out, "summary.md")) as f:
-        print(f.read())
+    if lead:
+        os.makedirs(out, exist_ok=True)
+        aggregate(out, rows)
+        with open(os.path.join(out, "summary.md")) as f:
+            print(f.read())
 
 
 if __name__ == "__main__":

@@ -11,8 +11,11 @@ AntUMaze 0.58 GiB (0.28), SawyerPegPush 0.28 GiB (0.15).
 What may vary inside one program: the fields of `HParams` (numeric pytree leaves) and the seed.
 Everything else (network sizes, env, horizons, buffer sizes, schedule) changes the program's
 structure, so a grid over such fields runs as a sequence of programs (`split_grid`).
-Multi-host: call `jax.distributed.initialize()` first; `member_sharding` then spans all hosts'
-devices and the same code runs (each host feeds the same member list).
+Many processes (hosts): `init_distributed` first; every process then builds the same member
+list, `member_sharding` spans all processes' devices (`jax.devices()`), `put_members` makes the
+global arrays from the host data every process holds in full, `local_members` says which
+members this process's devices hold (the ones whose files it writes) and `gather` brings every
+member's metrics to every process. A single process is the same code with one process.
 """
 
 from __future__ import annotations
@@ -24,12 +27,15 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from outpace_jax.config import SWEEPABLE, HParams, TrainConfig
 
 __all__ = [
     "ALIASES",
+    "barrier",
     "Member",
     "member_sharding",
     "parse_grid",
@@ -37,6 +43,10 @@ __all__ = [
     "stack_hparams",
     "state_bytes",
     "check_memory",
+    "gather",
+    "init_distributed",
+    "local_members",
+    "put_members",
 ]
 
 # Short names accepted on the command line.
@@ -108,11 +118,19 @@ def split_grid(grid: dict[str, list[str]]) -> tuple[list[dict], list[dict[str, f
 
 
 def members(seeds: int, settings: list[dict[str, float]], n_devices: int,
-            first_seed: int = 0) -> list[Member]:
-    """Every (setting × seed), padded with copies of the last one to a multiple of n_devices."""
+            first_seed: int = 0, pad_to: int | None = None) -> list[Member]:
+    """Every (setting × seed), padded with copies of the last one to a multiple of n_devices.
+    pad_to: the member count of a checkpoint being resumed, which was padded for the device
+    count it ran on (e.g. 2 hosts × 8 GPUs): pad to that instead, if it divides evenly."""
     out = [Member(i, first_seed + s, tuple(sorted(setting.items())))
            for i, (setting, s) in enumerate(itertools.product(settings, range(seeds)))]
     pad = (-len(out)) % n_devices
+    if pad_to is not None:
+        if pad_to < len(out) or pad_to % n_devices:
+            raise ValueError(
+                f"the checkpoint holds {pad_to} members, which neither covers this grid's "
+                f"{len(out)} members nor divides over {n_devices} devices")
+        pad = pad_to - len(out)
     last = out[-1]
     out += [dataclasses.replace(last, index=len(out) + j, padding=True) for j in range(pad)]
     return out
@@ -130,11 +148,64 @@ def stack_hparams(base: HParams, members_: list[Member]) -> HParams:
 
 
 def member_sharding(n_members: int) -> NamedSharding:
-    """Shard the leading member axis over every device (n_members must divide evenly)."""
+    """Shard the leading member axis over every device of every process (n_members must divide
+    evenly). jax.devices() lists the devices in process order, so process p holds a contiguous
+    block of members."""
     devices = np.asarray(jax.devices())
     if n_members % devices.size:
         raise ValueError(f"{n_members} members do not divide over {devices.size} devices; pad")
     return NamedSharding(Mesh(devices, ("sweep",)), PartitionSpec("sweep"))
+
+
+def local_members(sharding: NamedSharding, n_members: int) -> list[int]:
+    """Indices of the members this process's devices hold (their files are its to write)."""
+    rows = set()
+    for index in sharding.addressable_devices_indices_map((n_members,)).values():
+        rows.update(range(*index[0].indices(n_members)))
+    return sorted(rows)
+
+
+def put_members(tree, sharding: NamedSharding):
+    """Global arrays with the member axis sharded, from host values every process holds in
+    full (each process builds the same member list): each device takes its own rows."""
+    def put(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+
+    return jax.tree.map(put, tree)
+
+
+def barrier(name: str, timeout_s: int) -> None:
+    """Wait (at most timeout_s) until every process reaches `name`, a name used once: the
+    coordination service's barrier, not a device collective. Before a collective it makes the
+    processes arrive together: CPU (gloo) collectives give up after 30 s of waiting for a
+    process still compiling. A no-op in one process."""
+    ocp.multihost.get_barrier_sync_fn()(key=name, timeout_ms=timeout_s * 1000)
+
+
+def gather(tree, name: str, timeout_s: int) -> dict:
+    """Every member's values as numpy on every process (a round's metrics: small), after the
+    barrier `name`. One process: just the transfer to the host."""
+    barrier(name, timeout_s)
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None, init_timeout_s: int = 300,
+                     heartbeat_timeout_s: int = 100, shutdown_timeout_s: int = 300) -> None:
+    """`jax.distributed.initialize` with every wait capped: connecting (init_timeout_s), a
+    process that stops sending heartbeats (heartbeat_timeout_s: the coordination service then
+    names it and stops every other process, also one blocked in a collective) and the exit
+    barrier (shutdown_timeout_s). Arguments left None come from the cluster (SLURM, Open MPI,
+    TPU, or JAX_COORDINATOR_ADDRESS …), as `jax.distributed.initialize()` reads them. Must run
+    before anything touches a device."""
+    # CPU collectives between processes (the metric gathers; tests run 2 local processes).
+    # Accelerators use their own (NCCL), so this only matters on the CPU backend.
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        coordinator_address=coordinator, num_processes=num_processes, process_id=process_id,
+        initialization_timeout=init_timeout_s, heartbeat_timeout_seconds=heartbeat_timeout_s,
+        shutdown_timeout_seconds=shutdown_timeout_s)
 
 
 def state_bytes(init_fn, rng: jax.Array, hp: HParams) -> int:
@@ -144,8 +215,9 @@ def state_bytes(init_fn, rng: jax.Array, hp: HParams) -> int:
 
 
 def device_memory() -> int | None:
-    """Bytes one device can hold, where the backend says (GPU/TPU); None on CPU."""
-    stats = jax.devices()[0].memory_stats() or {}
+    """Bytes one device can hold, where the backend says (GPU/TPU); None on CPU. A local device:
+    another process's devices report nothing here."""
+    stats = jax.local_devices()[0].memory_stats() or {}
     return stats.get("bytes_limit")
 
 
