@@ -19,6 +19,7 @@ can be resumed, read and plotted on one machine.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -165,23 +166,29 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                      "steps_to_0.9": None if np.isnan(reached[i]) else int(reached[i]),
                      "wall_s": round(wall, 1), "failed": bool(failed[i]), "dir": dirs[i]})
     # Process 0 reads every member's metrics for the curves: all files closed first.
-    sw.barrier(f"{out} run directories written", sync_timeout_s)
+    with _with_the_others("waiting for every run directory to be written"):
+        sw.barrier(f"{out} run directories written", sync_timeout_s)
     return rows
 
 
-def _gathered(tree, name: str, timeout_s: int) -> dict:
-    """`sw.gather`, with the error of a process that lost the others saying so. The
-    coordination service then names the dead process and stops this one (within the
-    heartbeat timeout) as this error unwinds."""
+@contextlib.contextmanager
+def _with_the_others(what: str):
+    """A step that waits for the other processes; its error, when one of them died or hangs,
+    says so (the error text names the process: jax's coordination service knows which one
+    stopped sending heartbeats or missed the barrier, and stops this process too)."""
     try:
-        return sw.gather(tree, name, timeout_s)
+        yield
     except jax.errors.JaxRuntimeError as e:
         if jax.process_count() == 1:
             raise
         raise RuntimeError(
-            f"sweep process {jax.process_index()} of {jax.process_count()}: gathering the "
-            f"members' metrics ({name}) failed, so another process of this sweep has died, "
-            f"hangs or is unreachable; jax's coordination service names it: {e}") from e
+            f"sweep process {jax.process_index()} of {jax.process_count()}: {what} failed, so "
+            f"another process of this sweep has died, hangs or is unreachable: {e}") from e
+
+
+def _gathered(tree, name: str, timeout_s: int) -> dict:
+    with _with_the_others(f"gathering the members' metrics ({name})"):
+        return sw.gather(tree, name, timeout_s)
 
 
 def aggregate(out: str, rows: list[dict]) -> None:
