@@ -84,6 +84,10 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                       pad_to=pad_to)
     sharding = sw.member_sharding(len(mems))
     mine = set(sw.local_members(sharding, len(mems)))
+    if jax.process_count() > 1:  # which log to read for which member
+        print(f"process {jax.process_index()} of {jax.process_count()} holds members "
+              f"{sorted(mine)} of {len(mems)} (process 0 runs jax's coordination service)",
+              flush=True)
     runner = Runner(program, batched=True, sharding=sharding, members=members)
     hp = sw.stack_hparams(program.default_hparams(), mems)
     keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])

@@ -196,10 +196,17 @@ def test_two_processes_equal_one_and_resume_in_one(tmp_path, members):
         assert summary(two) == summary(ref)
 
 
+# What jax's coordination service prints when the process that dies is process 1 (it names
+# the process whose heartbeats stopped) or process 0 (the coordinator: its service is gone).
+DEATH = {1: r"[Tt]ask 1 heartbeat timeout|stopped sending heartbeats\):\s*1",
+         0: r"remote target coordination_service|coordination service"}
+
+
 @pytest.mark.slow
-def test_dead_process_stops_the_other(tmp_path):
-    """Process 1 is killed after its first round; process 0 must exit with an error naming
-    it within the heartbeat timeout plus a margin, not hang."""
+@pytest.mark.parametrize("dead", [1, 0])
+def test_dead_process_stops_the_other(tmp_path, dead):
+    """Process `dead` is killed after its first round; the other must exit with an error that
+    names it within the heartbeat timeout plus a margin, not hang."""
     tmp, out = str(tmp_path), os.path.join(str(tmp_path), "dead")
     port = free_port()
     logs = [os.path.join(tmp, f"p{i}.log") for i in range(2)]
@@ -207,32 +214,32 @@ def test_dead_process_stops_the_other(tmp_path):
     flags = ("--heartbeat-timeout-s", str(heartbeat), "--shutdown-timeout-s", "20")
     procs = [start(out, 30, "map", log, 2, NO_FMA, (i, 2, port), extra=flags)
              for i, log in enumerate(logs)]
+    survivor = procs[1 - dead]
     try:
-        # process 1 holds members 2 and 3: wait (capped) for its first metrics row
-        watched = None
+        # process 0 holds members 0 and 1, process 1 members 2 and 3: wait (capped) for the
+        # first metrics row of the process to kill
+        prefix, watched = f"{2 * dead:03d}_", None
         deadline = time.time() + CHILD_TIMEOUT_S
-        while time.time() < deadline and procs[0].poll() is None and procs[1].poll() is None:
-            if os.path.isdir(out):
-                mine = [d for d in sorted(os.listdir(out)) if d.startswith("002_")]
-                if mine:
-                    watched = os.path.join(out, mine[0], "metrics.jsonl")
+        while time.time() < deadline and all(p.poll() is None for p in procs):
+            if watched is None and os.path.isdir(out):
+                mine = [d for d in sorted(os.listdir(out)) if d.startswith(prefix)]
+                watched = os.path.join(out, mine[0], "metrics.jsonl") if mine else None
             if watched and os.path.isfile(watched) and os.path.getsize(watched) > 0:
                 break
             time.sleep(1)
-        assert procs[0].poll() is None and procs[1].poll() is None, [
-            open(log).read()[-2000:] for log in logs]
-        assert watched and os.path.getsize(watched) > 0, "process 1 wrote no round in time"
-        procs[1].kill()
+        assert all(p.poll() is None for p in procs), [open(log).read()[-2000:] for log in logs]
+        assert watched and os.path.getsize(watched) > 0, f"process {dead} wrote no round in time"
+        procs[dead].kill()
         killed = time.time()
-        rc = procs[0].wait(timeout=heartbeat + 90)
+        rc = survivor.wait(timeout=heartbeat + 90)
         elapsed = time.time() - killed
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    text = open(logs[0]).read()
+                p.wait(timeout=30)
+    text = open(logs[1 - dead]).read()
     assert rc != 0, text[-3000:]
     assert elapsed < heartbeat + 60, (elapsed, text[-3000:])
-    assert re.search(r"[Tt]ask 1 heartbeat timeout|stopped sending heartbeats\):\s*1", text), (
-        text[-3000:])
-    print(f"process 0 stopped {elapsed:.1f} s after process 1 was killed")
+    assert re.search(DEATH[dead], text), text[-3000:]
+    print(f"process {1 - dead} stopped {elapsed:.1f} s after process {dead} was killed")
