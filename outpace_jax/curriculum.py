@@ -20,6 +20,7 @@ __all__ = [
     "outcome_examples",
     "pool_add",
     "pool_init",
+    "pool_slots",
     "propose_goals",
 ]
 
@@ -55,6 +56,21 @@ def pool_init(size: int, horizon: int, goal_size: int) -> TrajectoryPool:
     )
 
 
+def pool_slots(pool: TrajectoryPool, ag: jax.Array, threshold: float,
+               keep: jax.Array | None = None) -> jax.Array:
+    """Where `pool_add` writes each of the trajectories ag [E, T+1, G]: int32 [E] slots, P (out
+    of range) for those it drops. What a curriculum that keeps per-trajectory data of its own
+    beside the pool (HGG's start observations) aligns that data with."""
+    size = pool.valid.shape[0]
+    moved = jnp.linalg.norm(ag[:, -1] - ag[:, 0], axis=-1) > threshold
+    if keep is not None:
+        moved = moved & keep
+    offset = jnp.cumsum(moved.astype(jnp.int32)) - 1
+    # Several of a batch may wrap onto one slot when E > P: keep only the newest of them.
+    kept = moved & (offset >= jnp.sum(moved) - size)
+    return jnp.where(kept, (pool.ptr + offset) % size, size).astype(jnp.int32)
+
+
 def pool_add(pool: TrajectoryPool, ag: jax.Array, threshold: float,
              keep: jax.Array | None = None) -> TrajectoryPool:
     """Insert the trajectories ag [E, T+1, G] whose ‖ag_0 − ag_T‖ > threshold (reference
@@ -64,10 +80,7 @@ def pool_add(pool: TrajectoryPool, ag: jax.Array, threshold: float,
     moved = jnp.linalg.norm(ag[:, -1] - ag[:, 0], axis=-1) > threshold
     if keep is not None:
         moved = moved & keep
-    offset = jnp.cumsum(moved.astype(jnp.int32)) - 1
-    # Several of a batch may wrap onto one slot when E > P: keep only the newest of them.
-    keep = moved & (offset >= jnp.sum(moved) - size)
-    slot = jnp.where(keep, (pool.ptr + offset) % size, size)  # `size` is out of range: dropped
+    slot = pool_slots(pool, ag, threshold, keep)  # `size` is out of range: dropped
     return TrajectoryPool(
         ag=pool.ag.at[slot].set(ag, mode="drop"),
         valid=pool.valid.at[slot].set(True, mode="drop"),
