@@ -169,7 +169,10 @@ class TrainConfig:
     f_first_step: int | None = None  # an extra first block (None: seed_steps // 2, reference)
     f_steps: int = 10
     f_batch: int = 512
-    reward: Literal["potential", "sparse"] = "potential"
+    # None: the curriculum's default, "potential" (f_φ-shaped) for OUTPACE and "sparse" for the
+    # baselines, which learn no f_φ (the paper's baselines are SAC + HER on the sparse reward).
+    reward: Literal["potential", "sparse"] | None = None
+    # How f_φ shapes the reward; None: the preset's form ("scaled" paper, "official" official).
     reward_form: Literal["paper", "official", "scaled"] | None = None
     # Upper clip of the shaped reward, any form (inf: no clip; also the hyperparameter of the
     # same name, so a sweep can grid it). None: the form's default — 0.0 for the paper and
@@ -199,6 +202,23 @@ class TrainConfig:
     # paper-form reward subtracts too; unanchored, the cost would rank candidates by it.
     cost_form: Literal["paper", "objective", "official"] | None = None
     matcher: Literal["auction", "sinkhorn", "hungarian", "scipy"] = "auction"
+    # Which curriculum proposes the goals (`outpace_jax.curricula`): OUTPACE (Alg. 1) or one of
+    # the paper's baselines in the same trainer — "none" (SAC + HER on the final goal), "uniform"
+    # (goals uniform on the free goal space), "hgg" (Ren et al. 2019), "currot" (Klink et al.
+    # 2022). docs/REFERENCE.md "Baseline curricula" has their constants and simplifications.
+    curriculum: Literal["outpace", "none", "uniform", "hgg", "currot"] = "outpace"
+    # HGG's cost min_t ‖ag_t − g+‖ − V(s₀, ag_t)·max_dis·(1 − γ)/L + c·‖ag₀ − ag₀'‖: c = 3.0 and
+    # L = 5.0 are the HGG paper's defaults (Ren et al. 2019, its code's --hgg_c, --hgg_L; the
+    # OUTPACE reference config also has hgg_c 3.0); the V term is scaled as in the HGG code.
+    hgg_c: float = 3.0
+    hgg_L: float = 5.0
+    # CURROT (Klink et al. 2022): particles of the goal distribution, the performance threshold
+    # δ (success rate; its maze experiment's DELTA = 0.6) and the per-update trust region ε in
+    # goal units. None: ε = 1.5 / 18 of the mean goal-box width (its maze's METRIC_EPS 1.5 on
+    # an 18-unit context box; 1.0 on the U maze's 12 units).
+    currot_particles: int = 100
+    currot_delta: float = 0.6
+    currot_epsilon: float | None = None
     explore_every: int = 10  # post-success goal switch period
     explore_candidates: int = 10
     explore_filter_step: int = 2048
@@ -217,7 +237,8 @@ class TrainConfig:
                     "f_steps", "f_batch", "cnml_every", "cnml_points", "cnml_outer_points",
                     "cnml_context_points",
                     "num_outcomes", "pool_trajectories", "explore_every",
-                    "explore_candidates", "eval_every", "eval_episodes", "checkpoint_every")
+                    "explore_candidates", "eval_every", "eval_episodes", "checkpoint_every",
+                    "hgg_L", "currot_particles")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
@@ -232,6 +253,12 @@ class TrainConfig:
             raise ValueError(f"future_p={self.future_p} must be in [0, 1]")
         if not 0.0 <= self.post_frac < 1.0:
             raise ValueError(f"post_frac={self.post_frac} must be in [0, 1)")
+        if self.hgg_c < 0:
+            raise ValueError(f"hgg_c={self.hgg_c} must be >= 0")
+        if not 0.0 < self.currot_delta <= 1.0:
+            raise ValueError(f"currot_delta={self.currot_delta} must be in (0, 1]")
+        if self.currot_epsilon is not None and not self.currot_epsilon > 0:
+            raise ValueError(f"currot_epsilon={self.currot_epsilon} must be positive")
 
     @property
     def constants(self) -> EnvConstants:
@@ -243,8 +270,9 @@ class TrainConfig:
 
 
 # The allowed values, read from TrainConfig's Literal types (the one place they are written).
-PRESETS, COSTS, REWARDS, MATCHERS = (literal_fields(TrainConfig)[k]
-                                     for k in ("preset", "cost", "reward", "matcher"))
+PRESETS, COSTS, MATCHERS, CURRICULA = (literal_fields(TrainConfig)[k]
+                                       for k in ("preset", "cost", "matcher", "curriculum"))
+REWARDS = tuple(r for r in literal_fields(TrainConfig)["reward"] if r is not None)
 
 
 def resolve(config: TrainConfig) -> TrainConfig:
@@ -266,6 +294,11 @@ def resolve(config: TrainConfig) -> TrainConfig:
         cost_form="official" if off else "paper",
         outcome_noise_law="normal" if off else "uniform",
     )
+    if config.reward is None:
+        from outpace_jax import curricula  # a curriculum says which reward it learns with
+
+        fill["reward"] = ("potential" if curricula.get(config.curriculum).learns_potential
+                          else "sparse")
     fill = {k: v for k, v in fill.items() if getattr(config, k) is None}
     config = dataclasses.replace(config, **fill)
     if config.f_first_step is None:

@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 import envs_mjx
-from outpace_jax import cnml, curriculum, potential, replay, sac
+from outpace_jax import cnml, curricula, curriculum, potential, replay, sac
 from outpace_jax.config import HParams, TrainConfig, default_hparams, resolve
 
 __all__ = ["MEMBER_LOOPS", "Program", "Runner", "Schedule", "TrainState", "over_members",
@@ -41,6 +41,7 @@ class TrainState:
     pool: curriculum.TrajectoryPool
     outcomes: jax.Array  # G+ [n_outcomes, G]
     goals: jax.Array  # current curriculum goals [K, G]
+    curriculum_state: object  # the curriculum's own pytree (`curricula`; () when it has none)
     hp: HParams
     rng: jax.Array
     env_steps: jax.Array  # int32
@@ -91,12 +92,16 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
         return int(before <= step < after)
 
     n_cnml = learning(config.cnml_every) + once(config.cnml_first_step) * config.cnml_first_epochs
+    # What the curriculum does not use is not trained (f_φ still is for the shaped reward).
+    cur = curricula.get(config.curriculum)
+    train_f = cur.learns_potential or config.reward == "potential"
     return Schedule(
         random_actions=seeding,
-        propose=round_index % config.goal_every_rounds == 0 and round_index > 0,
+        propose=(cur.proposes and round_index % config.goal_every_rounds == 0
+                 and round_index > 0),
         sac_updates=0 if after <= config.seed_steps else int(round(config.utd * per_round)),
-        f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps,
-        cnml_epochs=n_cnml,
+        f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps * train_f,
+        cnml_epochs=n_cnml * cur.learns_cnml,
         evaluate=crossings(config.eval_every) > 0,
     )
 
@@ -113,6 +118,7 @@ class Program:
         self.config = config = resolve(config)
         self.env = make_env(config)
         self.c = config.constants
+        self.curriculum = curricula.get(config.curriculum)
         env = self.env
         if config.num_goals > config.pool_trajectories:
             raise ValueError(
@@ -177,6 +183,7 @@ class Program:
         buf = functools.partial(replay.init, obs_size=self.O, goal_size=self.G,
                                 action_size=self.A)
         start = jax.vmap(env.reset)(jax.random.split(ks[4], cfg.num_goals))
+        curriculum_state, goals = self.curriculum.init(self, ks[6], start.info["achieved_goal"])
         return TrainState(
             sac=sac.init(ks[0], self.sac_config, env.observation_size, self.A, sac_hp),
             potential=potential.init(ks[1], self.f_config, self.G, f_hp),
@@ -186,7 +193,8 @@ class Program:
             pool=curriculum.pool_init(cfg.pool_trajectories, self.T, self.G),
             outcomes=curriculum.outcome_examples(ks[3], env.final_goal, cfg.num_outcomes,
                                                  self.c.outcome_noise, cfg.outcome_noise_law),
-            goals=start.info["achieved_goal"],
+            goals=goals,
+            curriculum_state=curriculum_state,
             hp=hp,
             rng=ks[5],
             env_steps=jnp.zeros((), jnp.int32),
@@ -219,6 +227,11 @@ class Program:
 
     # ---- curriculum (Alg. 1 line 3) -----------------------------------------------------------
     def propose(self, state: TrainState) -> tuple[TrainState, dict]:
+        """New curriculum goals in `state.goals`, by the configured curriculum (`curricula`)."""
+        return self.curriculum.propose(self, state)
+
+    def outpace_propose(self, state: TrainState) -> tuple[TrainState, dict]:
+        """OUTPACE's proposal (the "outpace" curriculum): Eq. 11 costs, trajectory matching."""
         cfg = self.config
         rng, k1, k2 = jax.random.split(state.rng, 3)
         states = curriculum.candidate_states(state.pool, self.candidate_stride)  # [P, S, G]
@@ -252,18 +265,24 @@ class Program:
         rng, k_reset, k_goal, k_roll = jax.random.split(state.rng, 4)
         es = jax.vmap(env.reset)(jax.random.split(k_reset, E))
         ag0 = es.info["achieved_goal"]
-        goals = curriculum.episode_goals(k_goal, state.goals, E,
-                                         state.hp.goal_noise * self._noise_axes,
+        noise = state.hp.goal_noise * self._noise_axes
+        if not self.curriculum.episode_noise:
+            noise = 0.0 * noise
+        goals = curriculum.episode_goals(k_goal, state.goals, E, noise,
                                          *self._goal_clip, ag0, env.success_radius)
         es = jax.vmap(env.with_goal)(es, goals)
         use_p = (state.env_steps >= cfg.explore_filter_step) & (state.cnml_epochs > 0)
         ctx_key, k_roll = jax.random.split(k_roll)
-        # The pool's trace is shared by every exploration query of the rollout.
-        context = cnml.prepare_context(state.cnml.params, self.cnml_context(state, ctx_key),
-                                       self.cnml_config)
+        if self.curriculum.learns_cnml:
+            # The pool's trace is shared by every exploration query of the rollout.
+            context = cnml.prepare_context(state.cnml.params, self.cnml_context(state, ctx_key),
+                                           self.cnml_config)
 
-        def p_fn(q, key):
-            return cnml.predict(state.cnml.params, q, context, key, self.cnml_config)
+            def p_fn(q, key):
+                return cnml.predict(state.cnml.params, q, context, key, self.cnml_config)
+        else:  # meta-NML never trains (use_p stays False): uniform post-success goals
+            def p_fn(q, key):
+                return jnp.zeros(q.shape[:1], jnp.float32)
 
         def step(carry, xs):
             es, reached, since, first = carry
@@ -315,6 +334,11 @@ class Program:
         cut = jnp.where(jnp.any(jumped, axis=1), jnp.argmax(jumped, axis=1), T).astype(jnp.int32)
         zeros = jnp.zeros((E,), jnp.int32)
         main_end = jnp.minimum(split, cut)
+        if self.curriculum.observes:
+            state = self.curriculum.observe(self, state, curricula.Episodes(
+                goal=goals, success=reached, obs0=raw[:, 0], ag=ag,
+                slot=curriculum.pool_slots(state.pool, ag, self.c.moved_threshold,
+                                           keep=cut == T)))
         state = state.replace(
             main=replay.add_episodes(state.main, raw, ag, goal, act, zeros, main_end),
             post=replay.add_episodes(state.post, raw, ag, goal, act, split,

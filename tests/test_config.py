@@ -17,12 +17,13 @@ EXPECTED_LITERALS = {
     "sac_dtype": ("float32", "bfloat16"),
     "temperature_rule": ("sac", "clipped", None),
     "f_activation": ("relu", "tanh", None),
-    "reward": ("potential", "sparse"),
+    "reward": ("potential", "sparse", None),
     "reward_form": ("paper", "official", "scaled", None),
     "outcome_noise_law": ("uniform", "normal", None),
     "cost": ("outpace", "only_cnml", "only_f"),
     "cost_form": ("paper", "objective", "official", None),
     "matcher": ("auction", "sinkhorn", "hungarian", "scipy"),
+    "curriculum": ("outpace", "none", "uniform", "hgg", "currot"),
 }
 
 

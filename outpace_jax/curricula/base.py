@@ -1,0 +1,79 @@
+"""The curriculum protocol: what the trainer asks of a goal-proposing method.
+
+A curriculum is a frozen dataclass (static structure only, hashable, so a jitted piece may close
+over it) whose methods are pure functions of the trainer's `Program` (static: env, sizes,
+config) and `TrainState` (the pytree, with the curriculum's own state in
+`TrainState.curriculum_state`, whose structure the curriculum chooses). Every method must be
+jittable and vmappable over seeds: the trainer's `Runner` jits and vmaps them with the rest of
+a round. The generic loop never branches on a curriculum's name, only on the flags below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING, Any
+
+import jax
+from flax import struct
+
+if TYPE_CHECKING:  # the trainer imports the curricula, not the other way round
+    from outpace_jax.trainer import Program, TrainState
+
+__all__ = ["Curriculum", "Episodes"]
+
+
+@struct.dataclass
+class Episodes:
+    """What one `collect` saw, for curricula that learn from outcomes (E episodes).
+
+    goal: [E, G] the goal each episode started with; success: [E] bool, whether the episode
+    reached that goal (before any post-success goal switch); obs0: [E, O] raw observation at
+    t = 0; ag: [E, T+1, G] achieved goals; slot: int32 [E] the trajectory pool slot each
+    episode was written to (`curriculum.pool_slots`; P where the pool dropped it)."""
+
+    goal: jax.Array
+    success: jax.Array
+    obs0: jax.Array
+    ag: jax.Array
+    slot: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Curriculum:
+    """Base of every curriculum; the defaults describe a fixed goal set.
+
+    Flags (read by the trainer's schedule and rollout, static):
+      learns_potential: f_φ must train (its blocks are scheduled even with the sparse reward);
+      learns_cnml: meta-NML must train (its epochs are scheduled, and the rollout's
+        post-success exploration may filter by p_CNML);
+      proposes: `propose` runs on the proposal rounds (False: the goals of `init` stay);
+      observes: `observe` runs after every `collect`;
+      episode_noise: each episode's goal gets the trainer's goal noise (`HParams.goal_noise`) on
+        top of a proposed goal; False: the episode's goal is a proposed goal as it is.
+    """
+
+    name: str = "base"
+    learns_potential: bool = False
+    learns_cnml: bool = False
+    proposes: bool = True
+    observes: bool = False
+    episode_noise: bool = True
+
+    def init(self, program: Program, rng: jax.Array, start_goals: jax.Array
+             ) -> tuple[Any, jax.Array]:
+        """(curriculum state, first goals [K, G]). start_goals [K, G]: achieved goals of K
+        resets, the trainer's goals before any proposal."""
+        del program, rng
+        return (), start_goals
+
+    def propose(self, program: Program, state: TrainState) -> tuple[TrainState, dict]:
+        """New curriculum goals in `state.goals` [K, G] (and state / rng updates); metrics are
+        scalars named "curriculum/…"."""
+        del program
+        return state, {}
+
+    def observe(self, program: Program, state: TrainState, episodes: Episodes) -> TrainState:
+        """Learn from the episodes a `collect` just added (only called when `observes`).
+        Deterministic: it must not draw from `state.rng`, which `collect` replaces after it."""
+        del program, episodes
+        return state

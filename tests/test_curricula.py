@@ -1,0 +1,418 @@
+"""Swappable curricula (`outpace_jax.curricula`): OUTPACE's numbers unchanged by the protocol,
+the baselines' config defaults and schedule, valid goals, jit/vmap safety, and each method's
+goal movement against independent references (numpy loops, scipy's assignment)."""
+
+import dataclasses
+import os
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+
+import envs_mjx
+from envs_mjx import ant_maze
+from outpace_jax import curricula, curriculum, potential, sac
+from outpace_jax.config import ENV_CONSTANTS, resolve
+from outpace_jax.curricula import currot, hgg, uniform
+from outpace_jax.trainer import Program, Runner, schedule
+from tests.test_trainer import TINY
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
+
+
+def _outpace_propose_before(prog, state):
+    """`Program.propose` as it was before the curriculum protocol (verbatim, self → prog)."""
+    cfg = prog.config
+    rng, k1, k2 = jax.random.split(state.rng, 3)
+    states = curriculum.candidate_states(state.pool, prog.candidate_stride)  # [P, S, G]
+    P, S, G = states.shape
+    flat = states.reshape(P * S, G)
+    goals_plus = state.outcomes[
+        jax.random.choice(k1, state.outcomes.shape[0], (cfg.num_goals,), replace=False)]
+    p_all = prog.p_cnml(state, jnp.concatenate([flat, goals_plus], axis=0), k2)
+    p_cand, p_goals = p_all[: P * S], p_all[P * S:]
+    start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
+    scaled = prog.scale_goal(flat)
+    v = -potential.value(state.potential, prog.scale_goal(start), scaled)
+    if cfg.cost_form != "official":
+        v = v + potential.value(state.potential, scaled, scaled)
+    cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
+                                 form=cfg.cost_form,
+                                 f_scale=prog.c.max_dis * (1.0 - state.hp.gamma),
+                                 c=state.hp.guidance_c)
+    goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
+                                            state.pool.valid, cfg.matcher)
+    any_valid = jnp.any(state.pool.valid)
+    goals = jnp.where(any_valid, goals, state.goals)
+    total = jnp.where(any_valid, total, 0.0)
+    return state.replace(goals=goals, rng=rng), {"curriculum/cost": total}
+
+
+@pytest.mark.slow
+def test_outpace_goals_unchanged():
+    """The default curriculum gives the goals of the code before the protocol: at every
+    proposal the same goals and cost as the old `Program.propose` on the same state, and after
+    each of rounds 0–2 the goals recorded by the old code (outpace_goals_tiny.npy, TINY, seed
+    0; recorded on x86-64 CPU, jax 0.10)."""
+    runner = Runner(Program(TINY))
+    prog = runner.program
+    old = jax.jit(lambda s: _outpace_propose_before(prog, s))
+    recorded = np.load(os.path.join(DATA, "outpace_goals_tiny.npy"))
+    state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
+    np.testing.assert_array_equal(np.asarray(state.goals),
+                                  np.asarray(Program(TINY).init(jax.random.PRNGKey(0),
+                                                                prog.default_hparams()).goals))
+    for r in range(3):
+        plan = schedule(TINY, r)
+        want = None
+        if plan.propose:
+            want = jax.device_get(old(jax.device_put(jax.device_get(state))))
+        state, m = runner.train_round(state, plan)
+        goals = np.asarray(state.goals)
+        if want is not None:
+            np.testing.assert_array_equal(goals, want[0].goals)
+            np.testing.assert_array_equal(np.asarray(m["curriculum/cost"]),
+                                          want[1]["curriculum/cost"])
+        np.testing.assert_allclose(goals, recorded[r], rtol=1e-5, atol=1e-5, err_msg=f"round {r}")
+    assert int(state.pool.valid.sum()) > 0 and plan.propose
+
+
+# ---- config, schedule ------------------------------------------------------------------------
+def test_reward_and_schedule_follow_the_curriculum():
+    assert resolve(TINY).reward == "potential"
+    for name in ("none", "uniform", "hgg", "currot"):
+        config = dataclasses.replace(TINY, curriculum=name)
+        assert resolve(config).reward == "sparse"
+        plans = [schedule(config, r) for r in range(4)]
+        assert all(p.f_steps == 0 and p.cnml_epochs == 0 for p in plans), name
+        assert any(p.propose for p in plans) == (name != "none")
+        assert any(p.sac_updates for p in plans)
+    base = [schedule(TINY, r) for r in range(4)]
+    assert sum(p.f_steps for p in base) > 0 and sum(p.cnml_epochs for p in base) > 0
+    # the shaped reward needs f_φ, whatever the curriculum; meta-NML only OUTPACE
+    shaped = dataclasses.replace(TINY, curriculum="hgg", reward="potential")
+    assert resolve(shaped).reward == "potential"
+    plans = [schedule(shaped, r) for r in range(4)]
+    assert [p.f_steps for p in plans] == [p.f_steps for p in base]
+    assert all(p.cnml_epochs == 0 for p in plans)
+
+
+@pytest.mark.parametrize("field,value", [("curriculum", "vds"), ("currot_delta", 0.0),
+                                         ("currot_particles", 0), ("hgg_L", 0.0),
+                                         ("hgg_c", -1.0), ("currot_epsilon", -0.5)])
+def test_bad_curriculum_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(TINY, **{field: value})
+    with pytest.raises(ValueError, match="vds"):
+        curricula.get("vds")
+
+
+# ---- shared states ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def base_states():
+    """Two fresh TINY states (seeds 0, 1), their pools filled with random walks from the
+    start, 6 of 8 slots valid."""
+    prog = Program(TINY)
+    init = jax.jit(prog.init)
+    out = []
+    for seed in (0, 1):
+        state = init(jax.random.PRNGKey(seed), prog.default_hparams())
+        steps = 0.2 * jax.random.normal(jax.random.PRNGKey(10 + seed), (8, prog.T, 2))
+        ag = jnp.concatenate([jnp.zeros((8, 1, 2)), jnp.cumsum(steps, axis=1)], axis=1)
+        pool = state.pool.replace(ag=ag, valid=jnp.arange(8) < 6)
+        out.append(jax.device_get(state.replace(pool=pool)))
+    return out
+
+
+def with_curriculum(state, name, seed=0):
+    """(program, state): `state` with the curriculum `name`'s own init (same structure
+    elsewhere: the curriculum only changes `curriculum_state` and `goals`)."""
+    prog = Program(dataclasses.replace(TINY, curriculum=name))
+    cs, goals = prog.curriculum.init(prog, jax.random.PRNGKey(100 + seed), state.goals)
+    return prog, state.replace(curriculum_state=cs, goals=goals)
+
+
+def stack(states):
+    return jax.tree.map(lambda *x: jnp.stack(x), *states)
+
+
+@pytest.mark.parametrize("name", ["uniform", "hgg", "currot"])
+def test_propose_vmap_equals_each_seed(base_states, name):
+    pairs = [with_curriculum(s, name, i) for i, s in enumerate(base_states)]
+    prog = pairs[0][0]
+    if prog.curriculum.observes:  # give the observers something of their own to use
+        ep = lambda s: curricula.Episodes(  # noqa: E731
+            goal=s.goals, success=jnp.arange(4) % 2 == 0,
+            obs0=jnp.ones((4, prog.O)) * s.goals[:1, :1], ag=s.pool.ag[:4],
+            slot=jnp.arange(4, dtype=jnp.int32))
+        pairs = [(p, prog.curriculum.observe(p, s, ep(s))) for p, s in pairs]
+    states = [s for _, s in pairs]
+    one = jax.jit(prog.propose)
+    alone = [jax.device_get(one(s)) for s in states]
+    batched = jax.device_get(jax.jit(jax.vmap(prog.propose))(stack(states)))
+    for i, (s_i, m_i) in enumerate(alone):
+        for a, b in zip(jax.tree.leaves((s_i.goals, s_i.curriculum_state, m_i)),
+                        jax.tree.leaves(jax.tree.map(lambda x: x[i],
+                                                     (batched[0].goals,
+                                                      batched[0].curriculum_state,
+                                                      batched[1]))), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    lo, hi = (np.asarray(b) for b in uniform.goal_box(prog))
+    for s_i, _ in alone:
+        assert np.all((s_i.goals >= lo - 1e-6) & (s_i.goals <= hi + 1e-6))
+    assert not np.array_equal(alone[0][0].goals, alone[1][0].goals)
+
+
+def test_outpace_propose_unchanged(base_states):
+    """The default curriculum's proposal is the old `Program.propose`, bit for bit, on a state
+    with a filled pool (the fast check; the 3-round one above is marked slow)."""
+    prog = Program(TINY)
+    state = jax.device_put(base_states[1])
+    want_state, want_m = jax.jit(lambda s: _outpace_propose_before(prog, s))(state)
+    got_state, got_m = jax.jit(prog.propose)(state)
+    np.testing.assert_array_equal(np.asarray(got_state.goals), np.asarray(want_state.goals))
+    np.testing.assert_array_equal(np.asarray(got_state.rng), np.asarray(want_state.rng))
+    np.testing.assert_array_equal(np.asarray(got_m["curriculum/cost"]),
+                                  np.asarray(want_m["curriculum/cost"]))
+    assert not np.array_equal(np.asarray(got_state.goals), np.asarray(state.goals))
+
+
+# ---- none ------------------------------------------------------------------------------------
+def test_none_collects_on_the_final_goal(base_states):
+    prog, state = with_curriculum(base_states[0], "none")
+    final = np.asarray(prog.env.final_goal)
+    np.testing.assert_array_equal(np.asarray(state.goals), np.tile(final, (TINY.num_goals, 1)))
+    n0 = int(state.main.size)
+    state, _ = jax.jit(lambda s: prog.collect(s, True))(state)
+    goals = np.asarray(state.main.goal)[n0:int(state.main.size)]
+    assert goals.shape[0] > 0
+    np.testing.assert_array_equal(goals, np.broadcast_to(final, goals.shape))
+
+
+# ---- uniform ---------------------------------------------------------------------------------
+def _free_numpy(layout, xy, margin):
+    """Free-space test by a loop over the wall cells (independent of `MazeLayout.is_free`)."""
+    ex0, ey0, ex1, ey1 = layout.extent
+    out = (xy[:, 0] >= ex0) & (xy[:, 0] <= ex1) & (xy[:, 1] >= ey0) & (xy[:, 1] <= ey1)
+    for x0, y0, x1, y1 in np.asarray(layout.wall_cells):
+        inside = ((xy[:, 0] >= x0 - margin) & (xy[:, 0] <= x1 + margin)
+                  & (xy[:, 1] >= y0 - margin) & (xy[:, 1] <= y1 + margin))
+        out &= ~inside
+    return out
+
+
+@pytest.mark.parametrize("env_name", ["PointUMaze", "PointNMaze", "PointSpiralMaze", "AntUMaze"])
+def test_uniform_goals_are_free_and_uniform(env_name):
+    env = envs_mjx.make(env_name)
+    fake = types.SimpleNamespace(env=env, c=ENV_CONSTANTS[env_name])
+    layout = env.layout if hasattr(env, "layout") else ant_maze.U_LAYOUT
+    lo, hi = uniform.goal_box(fake)
+    n = 2000
+    goals = np.asarray(jax.jit(lambda k: uniform.sample_free(
+        k, n, lo, hi, uniform.free_test(env)))(jax.random.PRNGKey(0)))
+    assert goals.shape == (n, 2)
+    assert _free_numpy(layout, goals, uniform.FREE_MARGIN).all()
+    assert len(np.unique(goals, axis=0)) == n
+    # uniform on the free space: the share of each half of the box matches rejection sampling
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(lo, hi, (200_000, 2))
+    ref = ref[_free_numpy(layout, ref, uniform.FREE_MARGIN)]
+    for axis in (0, 1):
+        mid = 0.5 * (lo[axis] + hi[axis])
+        p = np.mean(ref[:, axis] > mid)
+        got = np.mean(goals[:, axis] > mid)
+        assert abs(got - p) < 4 * np.sqrt(p * (1 - p) / n), (axis, got, p)
+
+
+def test_uniform_box_keeps_the_goal_clip():
+    env = envs_mjx.make("SawyerPegPush")
+    fake = types.SimpleNamespace(env=env, c=ENV_CONSTANTS["SawyerPegPush"])
+    lo, hi = uniform.goal_box(fake)
+    assert uniform.free_test(env) is None
+    goals = np.asarray(uniform.sample_free(jax.random.PRNGKey(1), 50, lo, hi, None))
+    assert np.all(goals[:, 2] >= np.float32(0.0147)) and np.all(goals[:, 2] <= np.float32(0.0148))
+    assert np.all(goals[:, :2] >= np.asarray(env.spec.goal_low[:2], np.float32))
+    assert np.all(goals[:, :2] <= np.asarray(env.spec.goal_high[:2], np.float32))
+    assert np.all(goals[:, :2] >= np.float32(-0.6)) and np.all(goals[:, :2] <= np.float32(1.0))
+    with pytest.raises(ValueError, match="n=0"):
+        uniform.sample_free(jax.random.PRNGKey(1), 0, lo, hi, None)
+
+
+# ---- HGG -------------------------------------------------------------------------------------
+def _hand_pool(T, P=8):
+    """P trajectories of T+1 states from near the origin: 5 toward the final goal (0, 8) to
+    varying extents, 2 away from it, 1 slot empty."""
+    t = np.linspace(0.0, 1.0, T + 1)[:, None]
+    ends = [(0, 8), (0, 6), (0, 4), (0, 2), (0, 7), (8, 0), (6, -1), (5, 5)]
+    starts = [(0.1 * i, -0.05 * i) for i in range(P)]
+    ag = np.stack([np.asarray(s) + t * (np.asarray(e) - np.asarray(s))
+                   for s, e in zip(starts, ends, strict=True)]).astype(np.float32)
+    valid = np.array([True] * 7 + [False])
+    return ag, valid
+
+
+def _hgg_numpy(ag, values, valid, goals_plus, target_start, c, scale):
+    """Naive loops: w(k, p) = min_t ‖ag_t − g_k‖ − scale·V_t + c‖ag_0 − s0_k‖, then scipy's
+    assignment over the valid trajectories."""
+    K, P = goals_plus.shape[0], ag.shape[0]
+    w = np.full((K, P), np.inf)
+    best = np.zeros((K, P), int)
+    for k in range(K):
+        for p in range(P):
+            if not valid[p]:
+                continue
+            res = [np.linalg.norm(ag[p, t] - goals_plus[k]) - scale * values[p, t]
+                   for t in range(ag.shape[1])]
+            best[k, p] = int(np.argmin(res))
+            w[k, p] = min(res) + c * np.linalg.norm(ag[p, 0] - target_start[k])
+    cols = np.flatnonzero(valid)
+    rows, j = linear_sum_assignment(w[:, cols])
+    traj = cols[j]
+    return ag[traj, best[rows, traj]], w[rows, traj].sum()
+
+
+def test_hgg_goals_match_numpy_and_scipy():
+    T = 20
+    ag, valid = _hand_pool(T)
+    rng = np.random.default_rng(0)
+    values = -rng.uniform(0, 100, (ag.shape[0], T + 1)).astype(np.float32)
+    goals_plus = (np.array([0.0, 8.0]) + rng.uniform(-0.5, 0.5, (4, 2))).astype(np.float32)
+    target_start = rng.uniform(-0.1, 0.1, (4, 2)).astype(np.float32)
+    scale = 8.1 * 0.01 / 5.0
+    got, total = jax.jit(lambda *a: hgg.hgg_goals(*a, 3.0, scale))(
+        ag, values, valid, goals_plus, target_start)
+    want, want_total = _hgg_numpy(ag, values, valid, goals_plus, target_start, 3.0, scale)
+    np.testing.assert_allclose(np.asarray(got), want, atol=1e-6)
+    np.testing.assert_allclose(float(total), want_total, rtol=1e-5)
+    # the goals sit on the trajectories toward G+, at their far ends (V is a small tie-breaker
+    # here, its term ≤ 1.6): the 4 longest of them, one each
+    toward = {tuple(ag[p, -1]) for p in (0, 1, 4, 2)}
+    assert {tuple(g) for g in want} == toward
+
+
+def test_hgg_propose_moves_toward_g_plus(base_states):
+    prog, state = with_curriculum(base_states[0], "hgg")
+    T = prog.T
+    ag, valid = _hand_pool(T)
+    pool = state.pool.replace(ag=jnp.asarray(ag), valid=jnp.asarray(valid))
+    obs0 = np.zeros((8, prog.O), np.float32)
+    obs0[:, :2] = ag[:, 0]
+    state = prog.curriculum.observe(prog, state.replace(pool=pool), curricula.Episodes(
+        goal=state.goals, success=jnp.zeros((8,), bool), obs0=jnp.asarray(obs0),
+        ag=jnp.asarray(ag), slot=jnp.arange(8, dtype=jnp.int32)))
+    np.testing.assert_array_equal(np.asarray(state.curriculum_state.start_obs), obs0)
+    new, m = jax.jit(prog.propose)(state)
+    goals = np.asarray(new.goals)
+    # V from the critic by hand (twin min at the deterministic action, clipped)
+    raw = np.repeat(obs0[:, None], T + 1, axis=1)
+    obs = prog.policy_obs(jnp.asarray(raw), jnp.repeat(jnp.asarray(ag[:, :1]), T + 1, axis=1),
+                          jnp.asarray(ag)).reshape(-1, prog.O + 4)
+    a = sac.act(state.sac, obs, jax.random.PRNGKey(0), True)
+    q = np.asarray(sac.q_values(state.sac.config, state.sac.critic_params, obs, a))
+    values = np.clip(q.min(0), -100.0, 0.0).reshape(8, T + 1)
+    # G+ and target starts as propose draws them
+    _, k1, k2 = jax.random.split(state.rng, 3)
+    gp = np.asarray(state.outcomes)[np.asarray(jax.random.choice(
+        k1, state.outcomes.shape[0], (TINY.num_goals,), replace=False))]
+    s0 = np.asarray(jax.vmap(prog.env.reset)(jax.random.split(k2, TINY.num_goals))
+                    .info["achieved_goal"])
+    want, want_total = _hgg_numpy(ag, values, valid, gp, s0, 3.0, 8.1 * 0.01 / 5.0)
+    np.testing.assert_allclose(goals, want, atol=1e-5)
+    np.testing.assert_allclose(float(m["curriculum/cost"]), want_total, rtol=1e-4)
+    final = np.asarray(prog.env.final_goal)
+    assert np.mean(np.linalg.norm(goals - final, axis=-1)) < 3.0
+    assert np.mean(np.linalg.norm(np.asarray(state.goals) - final, axis=-1)) > 7.0
+
+
+# ---- CURROT ----------------------------------------------------------------------------------
+def test_success_estimate_and_ring_match_numpy():
+    rng = np.random.default_rng(0)
+    goal = rng.normal(size=(6, 2)).astype(np.float32)
+    succ = (rng.uniform(size=6) > 0.5).astype(np.float32)
+    valid = np.array([1, 1, 1, 1, 0, 1], bool)
+    x = rng.normal(size=(3, 5, 2)).astype(np.float32)
+    got = np.asarray(currot.success_estimate(x, goal, succ, valid, 0.7))
+    want = np.zeros((3, 5))
+    for i in range(3):
+        for j in range(5):
+            k = [np.exp(-np.sum((x[i, j] - goal[b]) ** 2) / (2 * 0.7**2)) * valid[b]
+                 for b in range(6)]
+            want[i, j] = np.dot(k, succ) / (np.sum(k) + currot.KERNEL_FLOOR)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    cs = currot.CurrotState(particles=jnp.zeros((4, 2)), goal=jnp.zeros((4, 2)),
+                            success=jnp.zeros((4,)), valid=jnp.zeros((4,), bool),
+                            ptr=jnp.asarray(3, jnp.int32))
+    g = jnp.arange(12, dtype=jnp.float32).reshape(6, 2)  # 6 episodes into a ring of 4
+    cs = currot.record_episodes(cs, g, jnp.array([1, 0, 1, 0, 1, 1], bool))
+    ring_g, ring_s = np.zeros((4, 2)), np.zeros(4)
+    for e in range(6):  # numpy ring: slot (3 + e) % 4, later episodes overwrite
+        ring_g[(3 + e) % 4], ring_s[(3 + e) % 4] = np.asarray(g[e]), [1, 0, 1, 0, 1, 1][e]
+    np.testing.assert_array_equal(np.asarray(cs.goal), ring_g)
+    np.testing.assert_array_equal(np.asarray(cs.success), ring_s)
+    assert bool(cs.valid.all()) and int(cs.ptr) == (3 + 6) % 4
+
+
+def _w2(a, b):
+    c = np.sum((a[:, None] - b[None]) ** 2, axis=-1)
+    r, j = linear_sum_assignment(c)
+    return np.sqrt(c[r, j].mean())
+
+
+@pytest.mark.parametrize("success", [1.0, 0.0])
+def test_currot_moves_only_with_success(base_states, success):
+    prog, state = with_curriculum(base_states[0], "currot")
+    eps = currot.epsilon(prog)
+    assert eps == pytest.approx(1.0)  # 1.5 / 18 of the U maze's 12-unit box
+    propose = jax.jit(prog.propose)
+    observe = jax.jit(lambda s, e: prog.curriculum.observe(prog, s, e))
+    g_plus = np.asarray(state.outcomes)
+    dists = [_w2(np.asarray(state.curriculum_state.particles), g_plus)]
+    first = np.asarray(state.curriculum_state.particles)
+    for _ in range(4):
+        # synthetic outcomes: an episode at each particle, all with the same success
+        parts = state.curriculum_state.particles
+        ep = curricula.Episodes(goal=parts, success=jnp.full(parts.shape[:1], success > 0),
+                                obs0=jnp.zeros((parts.shape[0], prog.O)),
+                                ag=jnp.zeros((parts.shape[0], prog.T + 1, 2)),
+                                slot=jnp.full(parts.shape[:1], 8, jnp.int32))
+        before = np.asarray(parts)
+        state, m = propose(observe(state, ep))
+        after = np.asarray(state.curriculum_state.particles)
+        assert np.all(np.linalg.norm(after - before, axis=-1) <= eps + 1e-5)
+        dists.append(_w2(after, g_plus))
+        goals = np.asarray(state.goals)
+        assert all(np.any(np.all(after == g, axis=-1)) for g in goals)  # goals are particles
+    if success:
+        assert all(b < a - 0.5 for a, b in zip(dists, dists[1:], strict=False)), dists
+        assert float(m["curriculum/moved"]) > 0.9 * eps
+    else:
+        np.testing.assert_array_equal(np.asarray(state.curriculum_state.particles), first)
+        assert dists[-1] == dists[0]
+
+
+def test_currot_particle_moves_stop_where_success_stops():
+    """Successes only up to x = 2 on a line toward targets at x = 10: particles at x = 0 go no
+    farther than where the estimate stays ≥ δ; failing particles restart from the nearest
+    success."""
+    N = 6
+    xs = np.linspace(0.0, 2.0, 21)
+    goal = np.stack([np.concatenate([xs, xs + 3.0]), np.zeros(42)], -1).astype(np.float32)
+    succ = np.concatenate([np.ones(21), np.zeros(21)]).astype(np.float32)  # fails beyond 3
+    cs = currot.CurrotState(particles=jnp.asarray(np.array([[0.0, 0.0]] * 5 + [[4.0, 0.0]],
+                                                           np.float32)),
+                            goal=jnp.asarray(goal), success=jnp.asarray(succ),
+                            valid=jnp.ones((42,), bool), ptr=jnp.zeros((), jnp.int32))
+    targets = jnp.asarray(np.array([[10.0, 0.0]] * N, np.float32))
+    lo, hi = np.array([-20.0, -20.0], np.float32), np.array([20.0, 20.0], np.float32)
+    new, m = currot.move_particles(jax.random.PRNGKey(0), cs, targets, 5.0, 0.6, lo, hi)
+    new = np.asarray(new)
+    mu = np.asarray(currot.success_estimate(jnp.asarray(new), cs.goal, cs.success, cs.valid,
+                                            2.5))
+    assert np.all(mu[:5] >= 0.6) and np.all(np.abs(new[:, 1]) < 0.1)
+    assert np.all(new[:5, 0] > 1.0) and np.all(new[:5, 0] < 3.5), new
+    # the failing particle (x = 4) restarts at the successful end (x ≤ 2) and goes no farther
+    assert 1.5 < new[5, 0] < 2.2, new
+    assert float(m["curriculum/restarted"]) == pytest.approx(1 / N)
