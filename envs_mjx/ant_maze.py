@@ -1,4 +1,4 @@
-"""MJX `AntUMaze` ("Ant Locomotion", AntMazeSmall; SPEC §1.2): the gym ant in the U maze.
+"""MJX `AntUMaze` ("Ant Locomotion", AntMazeSmall; REFERENCE §1.2): the gym ant in the U maze.
 
 Model (written below as an MJCF string, `ant_maze_xml`):
   - the standard gym ant: joint defaults armature 1, damping 1, limited; geom defaults density 5,
@@ -16,7 +16,7 @@ Model (written below as an MJCF string, `ant_maze_xml`):
     ankles start outside their limit range, as in the reference).
   - 0.05 s per env step, as the reference's 0.01 × frame skip 5; here 0.00625 × 8 (see below).
 
-Physics options (MJX evaluates every candidate contact slot of every env every step, SPEC §3).
+Physics options (MJX evaluates every candidate contact slot of every env every step, REFERENCE §3).
 Each is an `AntUMazeConfig` field; `make(preset="official")` (`OFFICIAL`) restores the reference
 physics: RK4, dt 0.01 × 5, every geom colliding, every contact slot, MuJoCo's default solver.
   - contact filtering (`contacts="fast"`) with contype/conaffinity bits (1 = floor, 2 = walls;
@@ -28,7 +28,7 @@ physics: RK4, dt 0.01 × 5, every geom colliding, every contact slot, MuJoCo's d
     torso height and never reach the floor or a wall before a foot or the torso does).
   - `max_contact_points=8` (MJX's custom numeric): the solver keeps the 8 most penetrating of
     the 54 candidates. Over 48 native episodes thrown at the walls with random actions, at most 4
-    contacts were ever active at once (feet: one capsule end each). On the shared 2-core CPU
+    contacts were ever active at once (feet: one capsule end each). On a 2-core CPU
     (64 envs) the 8 slots run ≈ 4.7× faster than all 54 (651 vs 138 env steps/s).
   - integrator Euler at dt 0.00625 × frame skip 8. MJX's RK4 runs `forward` (collision + solve)
     4 times per physics step, i.e. 20 `forward`s per env step against 8 here (CPU, 64 envs:
@@ -60,11 +60,11 @@ at convergence. Preset "warp" runs the fast options on Warp with the reference's
 iterations: with 4 / 8 (not converged, and Warp and JAX differ in what they do then) its gait
 drifted from the reference (64 episodes, CPU: mean displacement after 300 steps (−0.31, 0.35)
 vs native (0.24, −0.02), ≈ 3 standard errors; 100 / 50: (−0.05, 0.23), MJX-JAX 4 / 8:
-(−0.06, 0.15)), and it is slower on the GPU too. Env steps/s on one H100 (session 6, 32,768
-envs): JAX default 0.58M, preset "warp" **1.51M** (4 / 8 iterations 1.20M, CG 0.29M, 7 Euler
-substeps 1.72M), the reference physics (preset "official" on Warp) 0.62M; 131,072 envs: 1.74M
-(7 substeps 1.99M). Warp data has leaves without an env axis (the contact pool), so batches are
-merged with `base.select`, never a plain `jax.tree.map(jnp.where, …)`.
+(−0.06, 0.15)), and it is slower on the GPU too. Env steps/s on one H100 (32,768 envs;
+docs/RESULTS.md): JAX default 0.58M, preset "warp" **1.51M** (4 / 8 iterations 1.20M, CG
+0.29M, 7 Euler substeps 1.72M), the reference physics (preset "official" on Warp) 0.62M;
+131,072 envs: 1.74M (7 substeps 1.99M). Warp data has leaves without an env axis (the contact
+pool), so batches are merged with `base.select`, never a plain `jax.tree.map(jnp.where, …)`.
 
 Non-finite physics: if any of qpos/qvel becomes non-finite after a step, that env is reset to a
 fresh random start inside `step` (its goal and step counter kept), and `metrics["nan_physics"]`
@@ -98,7 +98,7 @@ __all__ = [
     "U_LAYOUT",
 ]
 
-# The U maze of the point mazes (SPEC §1.1, cell 4): free space [−2, 10]² minus [−2, 6]×[2, 6].
+# The U maze of the point mazes (REFERENCE §1.1, cell 4): free space [−2, 10]² minus [−2, 6]×[2, 6].
 U_LAYOUT = MazeLayout.parse(U_MAZE)
 WALL_HALF_HEIGHT = 1.0
 TORSO_RADIUS = 0.25

@@ -30,7 +30,7 @@ __all__ = ["GoalEnv", "GoalEnvSpec", "State", "register", "make", "names", "auto
 
 @dataclasses.dataclass(frozen=True)
 class GoalEnvSpec:
-    """Static facts of a goal env (SPEC §1). Tuples so that the spec is hashable."""
+    """Static facts of a goal env (REFERENCE §1). Tuples so that the spec is hashable."""
 
     name: str
     obs_size: int  # raw observation, without achieved goal and goal

@@ -1,4 +1,4 @@
-"""Maze layouts of the point mazes (SPEC §1.1) and everything derived from them.
+"""Maze layouts of the point mazes (REFERENCE §1.1) and everything derived from them.
 
 A layout is a string of rows separated by "/", row 0 = lowest y (row index grows with +y,
 column index with +x); `B` wall, `R` start (free), `E` empty (free). Every cell is
@@ -35,7 +35,7 @@ __all__ = [
 
 CELL = 4.0
 
-# SPEC §1.1, verbatim (row 0 = lowest y).
+# REFERENCE §1.1, verbatim (row 0 = lowest y).
 U_MAZE = "BBBBB / BREEB / BBBEB / BEEEB / BBBBB"
 N_MAZE = "BBBBB / BREEB / BBBEB / BEEEB / BEBBB / BEEEB / BBBBB"
 SPIRAL_MAZE = "BBBBBBB / BEEEEEB / BEBBBBB / BEBREEB / BEBBBEB / BEEEEEB / BBBBBBB"

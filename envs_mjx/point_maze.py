@@ -1,4 +1,4 @@
-"""MJX point mazes of OUTPACE: `PointUMaze`, `PointNMaze`, `PointSpiralMaze` (SPEC §1.1).
+"""MJX point mazes of OUTPACE: `PointUMaze`, `PointNMaze`, `PointSpiralMaze` (REFERENCE §1.1).
 
 The agent is a point (sphere r = 0.5 plus a non-colliding "arrow" box) on slide-x, slide-y and
 hinge-z joints. A step is kinematic, as in the reference env:
@@ -34,7 +34,7 @@ model's choices):
   diameter 1 can touch in a 4-unit corridor, even pushed 1.1 deep into one wall by a kinematic
   move. It shrinks the constraint problem from 6–8 contacts (U–Spiral) to 3.
 
-Measured on 2 shared CPU cores (256 envs × 50 steps, `experiments/bench_envs.py --set ...`),
+Measured on 2 CPU cores (256 envs × 50 steps, `experiments/bench_envs.py --set ...`),
 env steps/s U / Spiral: default 37k / 33k; max_contact_points 4: 34k / 30k; no cap: 27k / 22k;
 no floor contact: no gain; walls="cells": 25k / 20k; integrator="rk4": 9.0k / 8.6k.
 
@@ -44,7 +44,7 @@ wall-pushing episodes, where the physics step meets a deep contact before the ma
 pulls the point back; there the mean |velocity| in the observation is ≈ 3.9 (fast) vs ≈ 1.6
 (reference) in the U maze, most of it from the merged wall geometry (walls="cells": 2.3).
 
-Solver iterations (session 4): 2 Newton / 4 line-search iterations instead of 4 / 8 change
+Solver iterations: 2 Newton / 4 line-search iterations instead of 4 / 8 change
 none of the figures above beyond noise — scripted success and first-success steps identical in
 all three mazes; wall-pushing mean |velocity| U / N / Spiral 3.69 / 3.54 / 3.50 (4 / 8: 3.93 /
 3.93 / 3.56; reference 1.61 / 1.66 / 1.70), |Δxy| to the reference after 10 wall-pushing steps
@@ -72,7 +72,7 @@ __all__ = ["PointMazeConfig", "PointMazeEnv", "MAZES", "REFERENCE_PHYSICS", "bui
 
 @dataclasses.dataclass(frozen=True)
 class MazeFacts:
-    """Per-maze constants of SPEC §1."""
+    """Per-maze constants of REFERENCE §1."""
 
     layout: str
     horizon: int
@@ -106,7 +106,7 @@ class PointMazeConfig:
     wall_radius: float = 0.4  # manual check: lines this far outside the wall faces
     restitution: float = 0.8
     reset_noise: float = 0.1  # qpos ~ U(±noise), qvel ~ N(0, noise²)
-    horizon: int | None = None  # None: the maze's SPEC horizon
+    horizon: int | None = None  # None: the maze's horizon (REFERENCE §1)
     # The turn a1 that reaches the physics is clipped to ±turn_clip. The action box is
     # a1 ∈ [−0.25, 0.25] (random warm-up actions), but the reference applies its policy's
     # output, clamped to [−1, 1], unclipped: 1.0 reproduces that (a 90° turn in 2 steps);

@@ -1,4 +1,4 @@
-"""MJX Sawyer peg envs of OUTPACE: `SawyerPegPush` and `SawyerPegPickPlace` (SPEC §1.3).
+"""MJX Sawyer peg envs of OUTPACE: `SawyerPegPush` and `SawyerPegPickPlace` (REFERENCE §1.3).
 
 One scene, two final goals. A step (0.0125 s = 5 × 0.0025 s, Euler, Newton) does
 
@@ -6,8 +6,8 @@ One scene, two final goals. A step (0.0125 s = 5 × 0.0025 s, Euler, Newton) doe
     finger ctrl ← (a3, −a3)
 
 Raw observation (7): hand xyz, gripper opening clip(‖right − left end-effector‖ / 0.1, 0, 1),
-pegHead xyz; the base class appends achieved goal (= pegHead) and goal → 13 (SPEC's "10" counts
-hand, opening, peg, goal). Success ‖pegHead − goal‖ ≤ 0.05.
+pegHead xyz; the base class appends achieved goal (= pegHead) and goal → 13 (the "10" of
+REFERENCE §1.3 counts hand, opening, peg, goal). Success ‖pegHead − goal‖ ≤ 0.05.
 
 The scene keeps the task of the reference scene (metaworld-v2 Sawyer: mocap-welded 7-dof arm,
 mesh gripper, box peg on a table inside retaining walls) while being cheap in MJX: 8 dofs and
@@ -113,7 +113,7 @@ __all__ = [
     "settled_state",
 ]
 
-# ---- constants of the scene (SPEC §1.3) ------------------------------------------------------
+# ---- constants of the scene (REFERENCE §1.3) -------------------------------------------------
 HAND_INIT = (0.4, 0.8, 0.2)
 PEG_INIT = (0.4, 0.8, 0.02)  # peg body (centre) before settling
 MOCAP_LOW = (-0.5, 0.2, 0.05)
@@ -155,7 +155,7 @@ GOAL_BOUNDS: dict[str, tuple[tuple[float, float, float], tuple[float, float, flo
 
 @dataclasses.dataclass(frozen=True)
 class SawyerPegConfig:
-    """Static options of the Sawyer peg scene (defaults: SPEC §1.3 with fast MJX physics)."""
+    """Static options of the Sawyer peg scene (defaults: REFERENCE §1.3 with fast MJX physics)."""
 
     frame_skip: int = 5
     timestep: float = 0.0025

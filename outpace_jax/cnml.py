@@ -3,7 +3,7 @@
 The model is a plain ReLU MLP ``goal_dim → hidden… → 2 logits`` stored as a list of ``(W, b)``
 pairs (``W: [d_in, d_out]``), so that the structure of one SGD step can be used directly.
 
-Inner ("finetune") loss of a query ``q`` with proposed label ``c`` (SPEC §2)::
+Inner ("finetune") loss of a query ``q`` with proposed label ``c`` (REFERENCE §2)::
 
     L(θ) = Σ_i w_i CE(f_θ(x_i), y_i) / Σ_i w_i     over {(q, c, w=1/32)} ∪ 63 context points,
     w_i = exp(−2.3 ‖x_i − q‖)                          (for the context points)
@@ -63,7 +63,7 @@ Params = list  # list[tuple[W [d_in, d_out], b [d_out]]]
 
 @dataclasses.dataclass(frozen=True)
 class CNMLConfig:
-    """Static meta-NML configuration (paper/SPEC defaults).
+    """Static meta-NML configuration (defaults: the paper and REFERENCE §2).
 
     ``chunk_size`` bounds the naive path (one weight copy per (query, label) lives at a time per
     chunk row); ``fast_chunk_size`` bounds the fast path ([chunk, M] and [chunk, 2, H] buffers;

@@ -1,8 +1,8 @@
-"""Run configuration: per-env constants (SPEC §1–2), presets, and the split between static
+"""Run configuration: per-env constants (REFERENCE §1–2), presets, and the split between static
 structure (`TrainConfig`, a frozen dataclass) and sweepable hyperparameters (`HParams`, a pytree).
 
 `preset="paper"` (default) follows the paper's text; `preset="official"` switches every field
-where the reference code differs (SPEC lists them) to the code's choice.
+where the reference code differs (docs/REFERENCE.md lists them) to the code's choice.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from flax import struct
 
 @dataclasses.dataclass(frozen=True)
 class EnvConstants:
-    """What the reference tunes per env (SPEC §1 table and §2)."""
+    """What the reference tunes per env (REFERENCE §1 table and §2)."""
 
     seed_steps: int
     bf_capacity: int  # B_f size in transitions
@@ -185,7 +185,7 @@ class TrainConfig:
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
     cnml_first_epochs: int = 3
     cnml_points: int = 512  # points per epoch → 2·points tasks
-    cnml_outer_points: int = 1023  # per class in the outer set (SPEC: 1023 + the query)
+    cnml_outer_points: int = 1023  # per class in the outer set (REFERENCE §2: 1023 + the query)
     cnml_second_order: bool = True
     # Per class in the finetune context of each p_CNML call (reference: a fresh set of
     # 1,024 G+ samples with replacement and 1,024 main-buffer achieved goals per call, from

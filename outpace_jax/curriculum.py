@@ -90,7 +90,7 @@ def pool_add(pool: TrajectoryPool, ag: jax.Array, threshold: float,
 
 def candidate_indices(horizon: int, stride: int) -> tuple[int, ...]:
     """Time indices of a trajectory's candidates: its last half every `stride`-th state plus
-    the final state (SPEC §2 Curriculum)."""
+    the final state (REFERENCE §2 Curriculum)."""
     idx = list(range(horizon // 2, horizon + 1, stride))
     if idx[-1] != horizon:
         idx.append(horizon)

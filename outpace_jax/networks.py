@@ -1,4 +1,4 @@
-"""Small flax MLP shared by SAC (actor, critics) and the potential f_φ (SPEC §2).
+"""Small flax MLP shared by SAC (actor, critics) and the potential f_φ (REFERENCE §2).
 
 Every layer is orthogonally initialised with gain 1 and zero bias, as in the reference
 implementation (its `weight_init` on every `nn.Linear`).

@@ -1,4 +1,4 @@
-"""The potential f_φ(ag, g) of OUTPACE (paper Eq. 5, SPEC §2) and its intrinsic reward.
+"""The potential f_φ(ag, g) of OUTPACE (paper Eq. 5, REFERENCE §2) and its intrinsic reward.
 
     f = potential.init(rng, potential.PotentialConfig(), goal_size=2, hparams=PotentialHParams())
     f, metrics = potential.train_block(f, batches, rng)          # 10 steps of Eq. 5
@@ -11,10 +11,11 @@ minimises its own Eq. 5 loss (the sum over members is minimised, so members stay
     L_m = mean f_m(s′, g) − mean f_m(s_g, g) + λ · mean(max(|f_m(s′, g) − f_m(s, g)| − b, 0)²)
 
 with s = ag, s′ = next_ag of a (relabelled) batch and target samples s_g = g + N(0, noise²)
-(SPEC: noise 0.1 mazes/Ant, 0.01 Sawyer). f is pushed up at the goal and down on visited states,
-while consecutive states may differ by at most b, so f(·, g) ≈ f(g, g) − b·(steps to g).
+(REFERENCE §2: noise 0.1 mazes/Ant, 0.01 Sawyer). f is pushed up at the goal and down on
+visited states, while consecutive states may differ by at most b, so
+f(·, g) ≈ f(g, g) − b·(steps to g).
 
-Paper vs reference code (SPEC §2):
+Paper vs reference code (REFERENCE §2):
 - activation "relu", bound b = 1 (paper, default) | "tanh", b = 0.1 (reference; config/hparams);
 - reward_form "paper": r = f(s′, g) − f(g, g) (the potential difference r = f(s) − f(s_g))
   | "official": r = (f(s′, g) − (max + 0.1)) / (2(std + 0.1)), with max and std of f over a
@@ -24,7 +25,8 @@ Paper vs reference code (SPEC §2):
   steps to the goal (tens per step in a maze), which a γ = 0.99 critic struggles to regress;
   this keeps the paper's reference point f(g, g) and removes the scale.
 
-Inputs are whatever the caller passes (the trainer applies SPEC's goal-space scaling first).
+Inputs are whatever the caller passes (the trainer first applies the goal-space scaling of
+REFERENCE §2).
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ class PotentialHParams:
     """Sweepable f_φ hyperparameters (pytree leaves)."""
 
     lr: float = 1e-4
-    lam: float = 25.0  # λ (SPEC: 50 for Spiral)
+    lam: float = 25.0  # λ (REFERENCE §2: 50 for Spiral)
     bound: float = 1.0  # Lipschitz bound b (reference code: 0.1)
     target_noise: float = 0.1  # s_g = g + N(0, noise²) (Sawyer: 0.01)
     adam_eps: float = 1e-8

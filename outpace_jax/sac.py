@@ -1,11 +1,11 @@
-"""Goal-conditioned SAC (SPEC §2) in pure JAX.
+"""Goal-conditioned SAC (REFERENCE §2) in pure JAX.
 
     state = sac.init(rng, sac.SACConfig(), obs_size, action_size, sac.SACHParams(adam_eps=1e-2))
     state, metrics = jax.jit(sac.update)(state, batch, rng)        # one critic update (+ actor …)
     action = sac.act(state, obs, rng, deterministic=True)  # or (state.actor_params, …, config)
 
 `obs` everywhere is the *policy input*: the caller concatenates observation, achieved goal and
-goal (SPEC's [obs, ag, g]) and applies SPEC's input scaling before calling this module.
+goal ([obs, ag, g]) and applies the input scaling of REFERENCE §2 before calling this module.
 
 Reference constants: 3×512 ReLU actor and twin critics, orthogonal init (gain 1, zero bias),
 tanh-squashed Gaussian with log σ = min + ½(max − min)(tanh(raw) + 1) ∈ [−10, 2], γ 0.99,
@@ -105,7 +105,7 @@ class SACHParams:
 
     lr: float = 1e-4  # actor and critic Adam learning rate
     alpha_lr: float = 1e-4  # Adam lr on log α ("sac" rule)
-    adam_eps: float = 1e-8  # SPEC: 1e-2 for U, N, Sawyer; 1e-8 Spiral, Ant (config.ENV_CONSTANTS)
+    adam_eps: float = 1e-8  # REFERENCE §2: 1e-2 U, N, Sawyer; 1e-8 Spiral, Ant (ENV_CONSTANTS)
     adam_b1: float = 0.9
     adam_b2: float = 0.999
     gamma: float = 0.99

@@ -6,7 +6,7 @@ One training iteration is
 
 each a pure, jittable function of the state (`Program` holds only static structure). The host
 loop (`experiments/train.py`) decides *how many* updates of each kind a round gets from the
-env-step schedule (SPEC §2: f_φ every 1000 steps, meta-NML every 3000, one SAC update per env
+env-step schedule (REFERENCE §2: f_φ every 1000 steps, meta-NML every 3000, one SAC update per env
 step × utd); those counts are static Python ints, identical across the members of a sweep, so
 `jax.vmap` of every piece runs a whole sweep as one program per piece.
 """
@@ -129,7 +129,7 @@ class Program:
         self.G = env.goal_size
         self.O = env.spec.obs_size
         self.A = env.action_size
-        # Input scaling of the policy observation [obs, ag, g] (SPEC §2): goal-space
+        # Input scaling of the policy observation [obs, ag, g] (REFERENCE §2): goal-space
         # coordinates only; identity elsewhere.
         offset = np.zeros(env.observation_size, np.float32)
         width = np.ones(env.observation_size, np.float32)
@@ -175,7 +175,7 @@ class Program:
         ks = jax.random.split(rng, 8)
         sac_hp = sac.SACHParams(lr=hp.sac_lr, adam_eps=hp.sac_adam_eps, gamma=hp.gamma,
                                 tau=hp.tau, alpha_init=hp.alpha_init)
-        # f_φ sees scaled goals, so the raw-space target noise (SPEC) is scaled too.
+        # f_φ sees scaled goals, so the raw-space target noise (REFERENCE §2) is scaled too.
         f_hp = potential.PotentialHParams(
             lr=hp.f_lr, lam=hp.lam, bound=hp.lipschitz_bound,
             target_noise=hp.f_target_noise / float(np.mean(self._goal_width)),

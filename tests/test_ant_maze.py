@@ -1,6 +1,6 @@
 """Tests of the MJX ant U maze (envs_mjx/ant_maze.py).
 
-CPU MJX is slow for the ant (SPEC §3), so one jitted, vmapped `lax.scan` rollout of E envs × T
+CPU MJX is slow for the ant (REFERENCE §3), so one jitted, vmapped `lax.scan` rollout of E envs × T
 steps is compiled once (module fixture) and reused by every test; the reference behaviour comes
 from native C MuJoCo running the reference physics (`preset="official"`: RK4, every geom
 colliding, default solver), which is cheap on a CPU.

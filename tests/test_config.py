@@ -74,7 +74,7 @@ def test_removed_fields_and_one_constants_table():
     with pytest.raises(TypeError):
         TrainConfig(log_every_rounds=1)
     assert not hasattr(sac, "ADAM_EPS")
-    # SPEC §2: Adam ε 1e-2 for U, N and both Sawyer tasks, 1e-8 for Spiral and Ant.
+    # REFERENCE §2: Adam ε 1e-2 for U, N and both Sawyer tasks, 1e-8 for Spiral and Ant.
     eps = {k: c.adam_eps for k, c in cfg.ENV_CONSTANTS.items()}
     assert eps == {"PointUMaze": 1e-2, "PointNMaze": 1e-2, "PointSpiralMaze": 1e-8,
                    "AntUMaze": 1e-8, "SawyerPegPush": 1e-2, "SawyerPegPickPlace": 1e-2}

@@ -1,4 +1,4 @@
-"""Point mazes (envs_mjx.point_maze, envs_mjx.maze_layout) against SPEC §1.1.
+"""Point mazes (envs_mjx.point_maze, envs_mjx.maze_layout) against REFERENCE §1.1.
 
 One jitted, vmapped rollout per maze (`_Rollouts`) is compiled once and reused by every test
 that steps the physics; per env and row it either follows scripted corridor waypoints or plays
@@ -22,8 +22,8 @@ from envs_mjx.point_maze import MAZES, REFERENCE_PHYSICS
 NAMES = ("PointUMaze", "PointNMaze", "PointSpiralMaze")
 E = 256  # envs per rollout; half scripted, half open-loop
 
-# ---- SPEC §1.1 free space, written out independently of the layout strings -----------------
-_SPEC_FREE = {
+# ---- REFERENCE §1.1 free space, written out independently of the layout strings -----------------
+_FREE = {
     "PointUMaze": ((-2, -2, 10, 10), [(-2, 2, 6, 6)]),
     "PointNMaze": ((-2, -2, 10, 18), [(-2, 2, 6, 6), (2, 10, 10, 14)]),
     "PointSpiralMaze": (
@@ -32,7 +32,7 @@ _SPEC_FREE = {
     ),
 }
 
-# Corridor centre-line waypoints to the final goal (SPEC §1.1 path descriptions).
+# Corridor centre-line waypoints to the final goal (REFERENCE §1.1 path descriptions).
 _WAYPOINTS = {
     "PointUMaze": [(8, 0), (8, 8), (0, 8)],
     "PointNMaze": [(8, 0), (8, 8), (0, 8), (0, 16), (8, 16)],
@@ -42,7 +42,7 @@ _K = max(len(w) for w in _WAYPOINTS.values())
 
 
 def spec_free(name: str, xy: np.ndarray) -> np.ndarray:
-    (x0, y0, x1, y1), holes = _SPEC_FREE[name]
+    (x0, y0, x1, y1), holes = _FREE[name]
     x, y = xy[..., 0], xy[..., 1]
     free = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     for a, b, c, d in holes:
@@ -52,7 +52,7 @@ def spec_free(name: str, xy: np.ndarray) -> np.ndarray:
 
 def _grid(name: str, step: float = 0.25) -> np.ndarray:
     """Points off every cell boundary (offset by step/2), 2 units beyond the free region."""
-    (x0, y0, x1, y1), _ = _SPEC_FREE[name]
+    (x0, y0, x1, y1), _ = _FREE[name]
     xs = np.arange(x0 - 2, x1 + 2, step) + step / 2
     ys = np.arange(y0 - 2, y1 + 2, step) + step / 2
     return np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
@@ -190,8 +190,8 @@ def test_layout_start_and_goal(name, ro):
     assert lay.cell_centre(*lay.start_cell) == (0.0, 0.0)
     assert bool(env.is_free(jnp.zeros(2), margin=1.5))
     assert bool(env.is_free(env.final_goal, margin=1.5))
-    np.testing.assert_array_equal(env.goal_low, np.asarray(_SPEC_FREE[name][0][:2], np.float32))
-    np.testing.assert_array_equal(env.goal_high, np.asarray(_SPEC_FREE[name][0][2:], np.float32))
+    np.testing.assert_array_equal(env.goal_low, np.asarray(_FREE[name][0][:2], np.float32))
+    np.testing.assert_array_equal(env.goal_high, np.asarray(_FREE[name][0][2:], np.float32))
 
 
 def _geom_blocked(model: mujoco.MjModel, pts: np.ndarray) -> np.ndarray:
@@ -300,7 +300,7 @@ def test_wall_check_matches_reference_loop(name, ro):
         for c, t in zip(wl.centre.astype(np.float64), wl.tangent.astype(np.float64), strict=True)
     ]
     rng = np.random.default_rng(0)
-    (x0, y0, x1, y1), _ = _SPEC_FREE[name]
+    (x0, y0, x1, y1), _ = _FREE[name]
     cand = rng.uniform((x0, y0), (x1, y1), size=(4000, 2))
     old = cand[np.asarray(env.is_free(jnp.asarray(cand), margin=0.45))][:600]
     new = old + rng.uniform(-1.5, 1.5, size=old.shape)

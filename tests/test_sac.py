@@ -177,7 +177,7 @@ def test_clipped_temperature_rule():
     eps = np.asarray(jax.random.normal(k_actor, batch.action.shape, jnp.float32), np.float64)
     out = _np_mlp(st.actor_params, np.asarray(batch.obs, np.float64))
     mu, raw = out[:, :A], out[:, A:]
-    log_std = -10.0 + 0.5 * 12.0 * (np.tanh(raw) + 1.0)  # SPEC: log σ ∈ [−10, 2]
+    log_std = -10.0 + 0.5 * 12.0 * (np.tanh(raw) + 1.0)  # REFERENCE §2: log σ ∈ [−10, 2]
     u = mu + np.exp(log_std) * eps
     log_pi = np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)
                     - np.log(1.0 - np.tanh(u) ** 2), axis=-1)
