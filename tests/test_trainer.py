@@ -243,3 +243,27 @@ def test_nan_reset_inside_an_episode_cuts_its_trajectory():
             assert step.max(initial=0.0) < 2.0, name  # no transition bridges the jump
     assert counts[True] == (2.0, 2 * 6, 0)  # transitions 0..5 of each episode, no pool entry
     assert counts[False][:2] == (0.0, 2 * 100) and counts[False][2] > 0
+
+
+def test_main_post_split_falls_at_the_first_success():
+    """collect: each episode's main-buffer segment ends with the transition that first reaches
+    its curriculum goal (or at T), and the post-success buffer holds the rest."""
+    import jax.numpy as jnp
+
+    prog = Program(dataclasses.replace(TINY, num_envs=8))
+    state = prog.init(jax.random.PRNGKey(3), prog.default_hparams())
+    # goals one unit from the start: random walks reach some of them, not all
+    state = state.replace(goals=jnp.tile(jnp.array([[1.0, 0.0]]), (TINY.num_goals, 1)))
+    state, m = jax.jit(lambda s: prog.collect(s, True))(state)
+    main, post = state.main, state.post
+    n_main, n_post = int(main.size), int(post.size)
+    n_reached = round(float(m["train/curriculum_success"]) * 8)
+    assert 0 < n_reached < 8
+    assert n_main + n_post == 8 * 100
+    hit = np.linalg.norm(np.asarray(main.next_ag[:n_main] - main.goal[:n_main]), axis=-1) <= 0.5
+    last = np.asarray(main.remaining[:n_main]) == 0
+    assert not np.any(hit & ~last)  # no success before a segment's end
+    assert int(np.sum(last)) == 8 and int(np.sum(hit & last)) == n_reached
+    # the post-success part: T − (first success + 1) transitions of each reaching episode
+    seg_len = np.diff(np.concatenate([[-1], np.flatnonzero(last)]))
+    assert n_post == sum(100 - n for n, h in zip(seg_len, hit[last], strict=True) if h)
