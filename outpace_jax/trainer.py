@@ -230,34 +230,6 @@ class Program:
         """New curriculum goals in `state.goals`, by the configured curriculum (`curricula`)."""
         return self.curriculum.propose(self, state)
 
-    def outpace_propose(self, state: TrainState) -> tuple[TrainState, dict]:
-        """OUTPACE's proposal (the "outpace" curriculum): Eq. 11 costs, trajectory matching."""
-        cfg = self.config
-        rng, k1, k2 = jax.random.split(state.rng, 3)
-        states = curriculum.candidate_states(state.pool, self.candidate_stride)  # [P, S, G]
-        P, S, G = states.shape
-        flat = states.reshape(P * S, G)
-        goals_plus = state.outcomes[
-            jax.random.choice(k1, state.outcomes.shape[0], (cfg.num_goals,), replace=False)]
-        p_all = self.p_cnml(state, jnp.concatenate([flat, goals_plus], axis=0), k2)
-        p_cand, p_goals = p_all[: P * S], p_all[P * S:]
-        start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
-        scaled = self.scale_goal(flat)
-        v = -potential.value(state.potential, self.scale_goal(start), scaled)
-        if cfg.cost_form != "official":  # anchored at f(s, s): see TrainConfig.cost_form
-            v = v + potential.value(state.potential, scaled, scaled)
-        cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
-                                     form=cfg.cost_form,
-                                     f_scale=self.c.max_dis * (1.0 - state.hp.gamma),
-                                     c=state.hp.guidance_c)
-        goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
-                                                state.pool.valid, cfg.matcher)
-        # Until a trajectory has moved there is nothing to propose: keep the old goals.
-        any_valid = jnp.any(state.pool.valid)
-        goals = jnp.where(any_valid, goals, state.goals)
-        total = jnp.where(any_valid, total, 0.0)  # all-+inf costs otherwise
-        return state.replace(goals=goals, rng=rng), {"curriculum/cost": total}
-
     # ---- rollouts (Alg. 1 lines 4–14) ---------------------------------------------------------
     def collect(self, state: TrainState, random_actions: bool) -> tuple[TrainState, dict]:
         cfg, env = self.config, self.env

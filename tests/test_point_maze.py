@@ -477,7 +477,13 @@ def test_actions_are_clipped_to_the_policy_range(ro):
     np.testing.assert_array_equal(ag1, ag2)
     assert np.max(np.abs(ag1 - ag3)) > 0.5  # turns past ±0.25 take effect
     assert env.spec.clip_low == (-1.0, -1.0) and env.spec.clip_high == (1.0, 1.0)
-    # one step from rest: θ₁ = θ₀ + 1 for a1 = 1 (closed form), not θ₀ + 0.25
+
+
+@pytest.mark.slow
+def test_turn_clip_closed_form():
+    """One step from rest: θ₁ = θ₀ + 1 for a1 = 1 (closed form), θ₀ + 0.25 with turn_clip 0.25."""
+    name = "PointUMaze"
+    env = envs_mjx.make(name)
     s0 = env.reset_with_goal(jax.random.PRNGKey(0), env.final_goal)
     s1 = env.step(s0, jnp.array([0.0, 1.0]))
     theta0 = float(s0.pipeline_state.qpos[2])

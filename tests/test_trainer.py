@@ -201,6 +201,7 @@ def test_batched_init_on_one_cpu_device_does_not_hang():
     assert out.stdout.strip().splitlines()[-1].split() == ["1", "0", "2"], out.stdout
 
 
+@pytest.mark.slow
 def test_nan_reset_inside_an_episode_cuts_its_trajectory():
     """An env whose physics guard restarts it mid-episode (metrics["nan_physics"] grows, as the
     Ant's does) must not leave a transition across the jump in any buffer, nor the trajectory
@@ -245,25 +246,26 @@ def test_nan_reset_inside_an_episode_cuts_its_trajectory():
     assert counts[False][:2] == (0.0, 2 * 100) and counts[False][2] > 0
 
 
-def test_main_post_split_falls_at_the_first_success():
+def test_main_post_split_falls_at_the_first_success(runner):
     """collect: each episode's main-buffer segment ends with the transition that first reaches
     its curriculum goal (or at T), and the post-success buffer holds the rest."""
     import jax.numpy as jnp
 
-    prog = Program(dataclasses.replace(TINY, num_envs=8))
-    state = prog.init(jax.random.PRNGKey(3), prog.default_hparams())
-    # goals one unit from the start: random walks reach some of them, not all
-    state = state.replace(goals=jnp.tile(jnp.array([[1.0, 0.0]]), (TINY.num_goals, 1)))
-    state, m = jax.jit(lambda s: prog.collect(s, True))(state)
+    prog = runner.program
+    state = runner.init(jax.random.PRNGKey(3), prog.default_hparams())
+    # goals two units from the start: random walks reach some of them, not all
+    state = state.replace(goals=jnp.tile(jnp.array([[2.0, 0.0]]), (TINY.num_goals, 1)))
+    state, m = runner.train_round(state, schedule(TINY, 0))  # round 0: one random collect
     main, post = state.main, state.post
+    e = TINY.num_envs
     n_main, n_post = int(main.size), int(post.size)
-    n_reached = round(float(m["train/curriculum_success"]) * 8)
-    assert 0 < n_reached < 8
-    assert n_main + n_post == 8 * 100
+    n_reached = round(float(m["train/curriculum_success"]) * e)
+    assert 0 < n_reached < e
+    assert n_main + n_post == e * 100
     hit = np.linalg.norm(np.asarray(main.next_ag[:n_main] - main.goal[:n_main]), axis=-1) <= 0.5
     last = np.asarray(main.remaining[:n_main]) == 0
     assert not np.any(hit & ~last)  # no success before a segment's end
-    assert int(np.sum(last)) == 8 and int(np.sum(hit & last)) == n_reached
+    assert int(np.sum(last)) == e and int(np.sum(hit & last)) == n_reached
     # the post-success part: T − (first success + 1) transitions of each reaching episode
     seg_len = np.diff(np.concatenate([[-1], np.flatnonzero(last)]))
     assert n_post == sum(100 - n for n, h in zip(seg_len, hit[last], strict=True) if h)
