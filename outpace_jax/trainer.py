@@ -77,16 +77,14 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
     before, after = round_index * per_round, (round_index + 1) * per_round
     seeding = before < config.seed_steps
 
-    def crossings(every: int, first: int = 0) -> int:
-        """How many of first, first + every, first + 2·every, … lie in [before, after)."""
-        lo, hi = max(before - first, 0), after - first
-        return max(-(-hi // every) - (-(-lo // every)), 0)
+    def multiples(every: int, lo: int) -> int:
+        """How many multiples of `every` lie in [lo, after)."""
+        return max(-(-after // every) - (-(-lo // every)), 0) if lo < after else 0
 
     def learning(every: int) -> int:
-        """Multiples of `every` in [before, after) at or after the seed steps (reference:
-        f_φ and meta-NML train on `step % every == 0` once the seed steps are over)."""
-        lo = max(before, config.seed_steps)
-        return max(-(-after // every) - (-(-lo // every)), 0) if lo < after else 0
+        """Multiples of `every` at or after the seed steps (reference: f_φ and meta-NML train
+        on `step % every == 0` once the seed steps are over)."""
+        return multiples(every, max(before, config.seed_steps))
 
     def once(step: int) -> int:
         return int(before <= step < after)
@@ -102,7 +100,7 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
         sac_updates=0 if after <= config.seed_steps else int(round(config.utd * per_round)),
         f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps * train_f,
         cnml_epochs=n_cnml * cur.learns_cnml,
-        evaluate=crossings(config.eval_every) > 0,
+        evaluate=multiples(config.eval_every, before) > 0,
     )
 
 
