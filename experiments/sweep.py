@@ -120,12 +120,12 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     reached = np.full(len(mems), np.nan)  # env steps at first eval success ≥ 0.9
     last_ckpt = start * per_round
     padding = np.array([m.padding for m in mems])
-    for r in range(start, n_rounds):
-        state, metrics = runner.train_round(state, schedule(config, r))
+
+    def record(r: int, metrics: dict) -> None:
+        """Round r's numbers to the host, the members' logs and the progress bar."""
         # Every member's numbers on every process: `failed` (checkpointed) and the summary
         # need all of them; each process then writes only its own members' files.
-        host = _gathered({**metrics, "goals": state.goals}, f"{out} round {r}",
-                         sync_timeout_s)
+        host = _gathered(metrics, f"{out} round {r}", sync_timeout_s)
         goals = host.pop("goals")
         steps = (r + 1) * per_round
         wall = time.time() - t0
@@ -144,10 +144,24 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         bar.update(1)
         bar.set_postfix(steps=steps, success=f"{np.nanmean(np.where(live, success, np.nan)):.2f}",
                         failed=int(failed.sum()))
+
+    pending = None
+    for r in range(start, n_rounds):
+        state, metrics = runner.train_round(state, schedule(config, r))
+        # The goals are copied out because the next round donates the state.
+        metrics = {**metrics, "goals": jnp.copy(state.goals)}
+        # Round r is queued before round r − 1's numbers are read (dispatch is asynchronous),
+        # so the device works on it while the host logs instead of waiting for the host.
+        if pending is not None:
+            record(*pending)
+        pending = (r, metrics)
+        steps = (r + 1) * per_round
         # Process 0's clock decides, so that every process stops after the same round.
         out_of_time = time_limit_s is not None and bool(multihost_utils.broadcast_one_to_all(
             np.bool_(time.time() - t0 > time_limit_s)))
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
+            record(*pending)  # the checkpoint's `failed` and the logs reach round r
+            pending = None
             checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist(),
                                                 "config": dataclasses.asdict(config),
                                                 "members": len(mems)})
