@@ -37,6 +37,9 @@ def test_memory_guard_message():
         sw.check_memory(per_member=2**50, n_members=4)
 
 
+# slow: the layout is checked in the default suite (test_sweep_distributed.py
+# test_put_local_gather_one_process), the numbers bit for bit in test_sweep_bitwise.py (slow).
+@pytest.mark.slow
 @pytest.mark.skipif(jax.device_count() < 4, reason="needs 4 (host) devices")
 def test_sharded_sweep_matches_unsharded():
     """The member axis really is split over 4 devices (every leaf of the state), and sharding
