@@ -1,11 +1,13 @@
 #!/bin/bash
 # The point-maze reproduction on one GPU, from the repository root:
 #   bash docs/gpu/maze_repro.sh
-# RUNS lists ENV:PRESET:ENV_STEPS; each is one sweep program of SEEDS seeds (default 5) at the
+# RUNS lists ENV:PRESET:ENV_STEPS[:CURRICULUM] (CURRICULUM default: outpace, see
+# outpace_jax/curricula; any env works, e.g. AntUMaze:official:1000000 or
+# PointUMaze:official:100000:hgg); each is one sweep program of SEEDS seeds (default 5) at the
 # reference's update ratio (one SAC update per env step, one episode per round), evaluated every
 # 2,000 env steps on 10 episodes at the final goal. The programs run side by side on the card
 # (an equal share of 90% of its memory each), time-boxed to what is left of END seconds (default
-# 560). A program that runs out of time leaves a checkpoint in $WORK/<env>-<preset> (default
+# 560). A program that runs out of time leaves a checkpoint in $WORK/<env>-<preset>[-<curriculum>] (default
 # WORK=runs/maze_repro) and the next invocation with the same WORK resumes it; finished ones are
 # skipped (DONE marker). EXTRA is passed on to every sweep.
 # Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
@@ -20,9 +22,11 @@ mkdir -p "$OUT" "$WORK"
 END=${END:-560}
 RUNS=${RUNS:-"PointUMaze:official:100000 PointNMaze:official:250000 PointSpiralMaze:official:600000"}
 todo=()
+# The run's directory (and log) name: env-preset, plus the curriculum when it is not outpace.
+name() { echo "$1-$2${3:+-$3}" | sed 's/-outpace$//'; }
 for run in $RUNS; do
-  IFS=: read -r env preset steps <<< "$run"
-  [ -f "$WORK/$env-$preset/DONE" ] || todo+=("$run")
+  IFS=: read -r env preset steps cur <<< "$run"
+  [ -f "$WORK/$(name "$env" "$preset" "$cur")/DONE" ] || todo+=("$run")
 done
 [ ${#todo[@]} -gt 0 ] || { echo "nothing left to run in $WORK"; exit 0; }
 FRAC=$(python3 -c "print(round(0.9 / ${#todo[@]}, 2))")
@@ -34,8 +38,9 @@ sync_out() {
     -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
 for run in "${todo[@]}"; do
-  IFS=: read -r env preset steps <<< "$run"
-  dir="$WORK/$env-$preset"
+  IFS=: read -r env preset steps cur <<< "$run"
+  n=$(name "$env" "$preset" "$cur")
+  dir="$WORK/$n"
   if compgen -G "$dir/checkpoints/*" > /dev/null; then
     where="--resume $dir"
   else
@@ -44,14 +49,15 @@ for run in "${todo[@]}"; do
   (XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
      --env "$env" --preset "$preset" --seeds "${SEEDS:-5}" --total-env-steps "$steps" \
      --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
-     --checkpoint-every 100000000 --time-limit-s "$LIMIT" $where ${EXTRA:-} \
-     >> "$OUT/$env-$preset.log" 2>&1
-   grep -q "time limit" <(tail -c 4000 "$OUT/$env-$preset.log") || touch "$dir/DONE") &
+     --curriculum "${cur:-outpace}" --checkpoint-every 100000000 --time-limit-s "$LIMIT" \
+     $where ${EXTRA:-} >> "$OUT/$n.log" 2>&1
+   grep -q "time limit" <(tail -c 4000 "$OUT/$n.log") || touch "$dir/DONE") &
 done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
 wait
 sync_out
 for run in "${todo[@]}"; do
-  IFS=: read -r env preset steps <<< "$run"
-  echo "== $env $preset"; tr '\r' '\n' < "$OUT/$env-$preset.log" | grep -v "warp" | tail -n 9
+  IFS=: read -r env preset steps cur <<< "$run"
+  n=$(name "$env" "$preset" "$cur")
+  echo "== $n"; tr '\r' '\n' < "$OUT/$n.log" | grep -v "warp" | tail -n 9
 done
