@@ -10,8 +10,8 @@ action box over the env's horizon (the seed-step behaviour) in two scenes:
 
 - ours: the `envs_mjx` env as the trainer runs it (vmapped MJX, default physics options);
 - reference: the reference repository's scene in native MuJoCo, rebuilt from its XML assets
-  (read from its git mirror into a temporary directory; texture files are dropped, they only
-  colour the rendering and some are absent from the mirror):
+  (read from a git clone of it, `--reference-repo`, into a temporary directory; texture files
+  are dropped, they only colour the rendering and some are absent from the repository):
   - AntUMaze: envs/AntEnv/envs/antenv/assets/ant.xml (RK4, dt 0.01, frame skip 5) plus the
     AntMazeSmall-v0 walls as its maze_env.py builds them (one box of half-size (2, 2, 1) per
     wall cell at (4j − 4, 4i − 4, 1), contype = conaffinity = 1); reset qpos0 + U(±0.1),
@@ -44,7 +44,6 @@ import envs_mjx
 from experiments.benchutil import write_csv
 from outpace_jax.config import ENV_CONSTANTS
 
-REFERENCE_REPO = "/work/.mirror/jayLEE0301+outpace_official/repo"
 ENVS = ("AntUMaze", "SawyerPegPush", "SawyerPegPickPlace")
 QUANTILES = (0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99)
 
@@ -205,7 +204,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--episodes", type=int, default=200, help="random-action episodes per scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=50, help="our env: episodes per MJX call")
-    p.add_argument("--reference-repo", default=REFERENCE_REPO, help="git dir of the reference")
+    p.add_argument("--reference-repo", default=None,
+                   help="a git clone of the reference implementation (github.com/jayLEE0301/"
+                        "outpace_official); without it only our scenes are measured")
     p.add_argument("--csv", default="build/check_moved.csv", help="CSV output path")
     args = p.parse_args(argv)
     names = [n.strip() for n in args.envs.split(",") if n.strip()]
@@ -219,13 +220,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for name in names:
         horizon = envs_mjx.make(name).horizon  # the reference's too (REFERENCE §1)
         threshold = ENV_CONSTANTS[name].moved_threshold
-        scenes = {
-            "ours (MJX)": lambda: ours(name, args.episodes, args.seed, args.batch),
-            "reference (native MuJoCo)": lambda: (
+        scenes = {"ours (MJX)": lambda: ours(name, args.episodes, args.seed, args.batch)}
+        if args.reference_repo is not None:
+            scenes["reference (native MuJoCo)"] = lambda: (
                 reference_ant(args.reference_repo, args.episodes, args.seed, horizon)
                 if name == "AntUMaze" else
-                reference_sawyer(args.reference_repo, name, args.episodes, args.seed, horizon)),
-        }
+                reference_sawyer(args.reference_repo, name, args.episodes, args.seed, horizon))
         for scene, measure in scenes.items():
             row = summarize(name, scene, measure(), threshold)
             rows.append(row)
