@@ -36,7 +36,6 @@ def make_program(env: envs_mjx.GoalEnv, batch: int, steps: int, raw: bool = Fals
     """→ jitted f(key) -> (final State, sum of successes): reset `batch` envs, then `steps`
     random steps. The success sum is returned so nothing is dead code. raw: scan the env's
     `frame_skip` (1 if it has none) plain `mjx.step`s per env step from the reset state instead."""
-    low, high = env.action_low, env.action_high
     if raw:
         def run_raw(key):
             d = jax.vmap(env.reset)(jax.random.split(key, batch)).pipeline_state
@@ -53,21 +52,23 @@ def make_program(env: envs_mjx.GoalEnv, batch: int, steps: int, raw: bool = Fals
 
         return jax.jit(run_raw)
 
-    def run(key):
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
+    return jax.jit(lambda key: random_rollout(env, key, batch, steps)[1:])
 
-        def body(state, k):
-            a = jax.random.uniform(
-                k, (batch, env.action_size), minval=low[None], maxval=high[None]
-            )
-            state = jax.vmap(env.step)(state, a)
-            return state, jnp.sum(state.info["success"])
 
-        state, succ = jax.lax.scan(body, state, jax.random.split(k_act, steps))
-        return state, jnp.sum(succ)
+def random_rollout(env: envs_mjx.GoalEnv, key: jax.Array, batch: int, steps: int):
+    """Reset `batch` envs, then `steps` uniform random actions in the action box →
+    (reset State, final State, sum of successes over the steps)."""
+    k_reset, k_act = jax.random.split(key)
+    start = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
 
-    return jax.jit(run)
+    def body(state, k):
+        a = jax.random.uniform(k, (batch, env.action_size), minval=env.action_low[None],
+                               maxval=env.action_high[None])
+        state = jax.vmap(env.step)(state, a)
+        return state, jnp.sum(state.info["success"])
+
+    final, succ = jax.lax.scan(body, start, jax.random.split(k_act, steps))
+    return start, final, jnp.sum(succ)
 
 
 def bench_one(

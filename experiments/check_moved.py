@@ -39,8 +39,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from scipy.stats import binomtest
 
 import envs_mjx
+from experiments.bench_envs import random_rollout
 from experiments.benchutil import write_csv
 from outpace_jax.config import ENV_CONSTANTS
 
@@ -100,16 +102,8 @@ def ours(name: str, episodes: int, seed: int, batch: int) -> np.ndarray:
 
     @jax.jit
     def run(key: jax.Array) -> jax.Array:
-        k_reset, k_act = jax.random.split(key)
-        state = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
-
-        def body(s, k):
-            a = jax.random.uniform(k, (batch, env.action_size), minval=env.action_low[None],
-                                   maxval=env.action_high[None])
-            return jax.vmap(env.step)(s, a), None
-
-        final, _ = jax.lax.scan(body, state, jax.random.split(k_act, env.horizon))
-        return jnp.linalg.norm(final.info["achieved_goal"] - state.info["achieved_goal"], axis=-1)
+        start, final, _ = random_rollout(env, key, batch, env.horizon)
+        return jnp.linalg.norm(final.info["achieved_goal"] - start.info["achieved_goal"], axis=-1)
 
     keys = jax.random.split(jax.random.key(seed), -(-episodes // batch))
     return np.concatenate([np.asarray(run(k)) for k in keys])[:episodes]
@@ -181,19 +175,12 @@ def reference_sawyer(repo: str, name: str, episodes: int, seed: int, horizon: in
     return out
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson interval of a binomial fraction k / n (a few percent at n = 200 is wide)."""
-    p, z2 = k / n, z * z / n
-    mid, half = (p + z2 / 2) / (1 + z2), z * np.sqrt(p * (1 - p) / n + z2 / (4 * n)) / (1 + z2)
-    return float(mid - half), float(mid + half)
-
-
 def summarize(env: str, scene: str, disp: np.ndarray, threshold: float) -> dict:
     q = np.quantile(disp, QUANTILES)
     k = int(np.sum(disp > threshold))
-    lo, hi = wilson(k, disp.size)
+    ci = binomtest(k, disp.size).proportion_ci(0.95, method="wilson")
     return {"env": env, "scene": scene, "episodes": disp.size, "threshold": threshold,
-            "moved": k / disp.size, "moved_ci95": f"[{lo:.3f}, {hi:.3f}]",
+            "moved": k / disp.size, "moved_ci95": f"[{ci.low:.3f}, {ci.high:.3f}]",
             **{f"q{int(100 * p)}": float(v) for p, v in zip(QUANTILES, q, strict=True)},
             "max": float(disp.max())}
 
