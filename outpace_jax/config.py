@@ -95,6 +95,7 @@ class HParams:
     guidance_c: jnp.ndarray
     goal_noise: jnp.ndarray
     reward_max: jnp.ndarray  # upper clip of the shaped reward (inf: none), any reward form
+    reward_margin: jnp.ndarray  # the shaped reward's margin above its reference point
     f_adam_eps: jnp.ndarray  # f_φ's Adam ε: the env's SAC ε, as in the reference
 
 
@@ -180,6 +181,11 @@ class TrainConfig:
     # errors (unclipped, a 120k-step CPU run had 30% positive rewards, up to +12, and its
     # critic diverged, Q mean +93); inf for the "official" form, unclipped in the reference.
     reward_max: float | None = None
+    # Margin m added to the shaped reward's reference point, any form: a constant cost of
+    # m / (2(σ + 0.1)) per step in the normalised forms (potential.py). Also the hyperparameter
+    # of the same name. None: the form's own, 0.1 for "official" (the reference's max + 0.1),
+    # 0 for "paper" and "scaled".
+    reward_margin: float | None = None
     cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
     cnml_every: int = 3000  # env steps between meta-NML epochs (at multiples ≥ seed_steps)
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
@@ -446,6 +452,9 @@ def resolve(config: TrainConfig) -> TrainConfig:
     if config.reward_max is None:
         config = dataclasses.replace(
             config, reward_max=math.inf if config.reward_form == "official" else 0.0)
+    if config.reward_margin is None:
+        config = dataclasses.replace(
+            config, reward_margin=0.1 if config.reward_form == "official" else 0.0)
     return config
 
 
@@ -461,6 +470,7 @@ def default_hparams(config: TrainConfig) -> HParams:
         f_target_noise=c.f_target_noise, cnml_lr=1e-3, L=c.L, guidance_c=4.0,
         goal_noise=c.goal_noise,
         reward_max=config.reward_max,
+        reward_margin=config.reward_margin,
         f_adam_eps=c.adam_eps,
     )
     return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})

@@ -18,12 +18,15 @@ f(·, g) ≈ f(g, g) − b·(steps to g).
 Paper vs reference code (REFERENCE §2):
 - activation "relu", bound b = 1 (paper, default) | "tanh", b = 0.1 (reference; config/hparams);
 - reward_form "paper": r = f(s′, g) − f(g, g) (the potential difference r = f(s) − f(s_g))
-  | "official": r = (f(s′, g) − (max + 0.1)) / (2(std + 0.1)), with max and std of f over a
-  sample, set by `refresh_stats` (call it after each training block)
+  | "official": r = (f(s′, g) − (max + m)) / (2(std + 0.1)), m = 0.1, with max and std of f
+  over a sample, set by `refresh_stats` (call it after each training block)
   | "scaled" (ours, not in either): the paper's difference on the official scale,
-  r = (f(s′, g) − f(g, g)) / (2(std + 0.1)). With b = 1 the paper form grows like the number of
-  steps to the goal (tens per step in a maze), which a γ = 0.99 critic struggles to regress;
-  this keeps the paper's reference point f(g, g) and removes the scale.
+  r = (f(s′, g) − (f(g, g) + m)) / (2(std + 0.1)), m = 0 by default. With b = 1 the paper form
+  grows like the number of steps to the goal (tens per step in a maze), which a γ = 0.99
+  critic struggles to regress; this keeps the paper's reference point f(g, g) and removes the
+  scale. The margin m (`reward`'s argument, any form) raises the reference point: a constant
+  cost of m / (2(std + 0.1)) per step on top of f's difference. The official form's m = 0.1 is
+  such a cost; it is what keeps the official reward near −1 per step while f is still flat.
 
 Inputs are whatever the caller passes (the trainer first applies the goal-space scaling of
 REFERENCE §2).
@@ -269,11 +272,16 @@ def refresh_stats(state: PotentialState, values: jax.Array) -> PotentialState:
     return state.replace(stat_max=jnp.max(values), stat_std=jnp.std(values))
 
 
-def reward(state: PotentialState, next_ag: jax.Array, goal: jax.Array) -> jax.Array:
-    """Intrinsic reward: next_ag [..., G], goal [..., G] -> [...] (form from the config)."""
+def reward(state: PotentialState, next_ag: jax.Array, goal: jax.Array,
+           margin: float | jax.Array | None = None) -> jax.Array:
+    """Intrinsic reward: next_ag [..., G], goal [..., G] -> [...] (form from the config), with
+    the reference point raised by `margin` [] (None: the form's own, 0.1 for "official", else
+    0)."""
+    form = state.config.reward_form
+    if margin is None:
+        margin = 0.1 if form == "official" else 0.0
     f = value(state, next_ag, goal)
-    if state.config.reward_form == "paper":
-        return f - value(state, goal, goal)
-    if state.config.reward_form == "scaled":
-        return (f - value(state, goal, goal)) / (2.0 * (state.stat_std + 0.1))
-    return (f - (state.stat_max + 0.1)) / (2.0 * (state.stat_std + 0.1))
+    ref = state.stat_max if form == "official" else value(state, goal, goal)
+    if form == "paper":
+        return f - (ref + margin)
+    return (f - (ref + margin)) / (2.0 * (state.stat_std + 0.1))

@@ -340,7 +340,8 @@ class Program:
         goal [..., G] raw: what a curriculum scoring the critic's errors must use too."""
         if self.config.reward == "sparse":
             return success.astype(jnp.float32) - 1.0
-        r = potential.reward(state.potential, self.scale_goal(next_ag), self.scale_goal(goal))
+        r = potential.reward(state.potential, self.scale_goal(next_ag), self.scale_goal(goal),
+                             state.hp.reward_margin)
         return jnp.minimum(r, state.hp.reward_max)
 
     def sac_updates(self, state: TrainState, n: int) -> tuple[TrainState, dict]:

@@ -117,6 +117,15 @@ def test_rewards(trained):
     scaled = off.replace(config=dataclasses.replace(off.config, reward_form="scaled"))
     np.testing.assert_allclose(np.asarray(potential.reward(scaled, batch.next_ag, batch.goal)),
                                (f - fg) / (2 * (f.std() + 0.1)), rtol=1e-4, atol=1e-5)
+    # the margin raises the reference point of every form: a constant cost per step
+    np.testing.assert_allclose(
+        np.asarray(potential.reward(scaled, batch.next_ag, batch.goal, 0.1)),
+        (f - fg - 0.1) / (2 * (f.std() + 0.1)), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(potential.reward(off, batch.next_ag, batch.goal, jnp.float32(0.3))),
+        (f - (f.max() + 0.3)) / (2 * (f.std() + 0.1)), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(potential.reward(st, batch.next_ag, batch.goal, 0.5)),
+                               f - fg - 0.5, rtol=1e-5, atol=1e-5)
     # closer to the goal → larger reward (paper form)
     r = np.asarray(potential.reward(st, batch.next_ag, batch.goal))
     _, (i, j, k) = _chain_batch()
