@@ -308,9 +308,9 @@ class Program:
         main_end = jnp.minimum(split, cut)
         if self.curriculum.observes:
             state = self.curriculum.observe(self, state, curricula.Episodes(
-                goal=goals, success=reached, obs0=raw[:, 0], ag=ag,
+                goal=goals, success=reached, obs=raw, ag=ag,
                 slot=curriculum.pool_slots(state.pool, ag, self.c.moved_threshold,
-                                           keep=cut == T), obs=raw, steps=main_end))
+                                           keep=cut == T), steps=main_end))
         state = state.replace(
             main=replay.add_episodes(state.main, raw, ag, goal, act, zeros, main_end),
             post=replay.add_episodes(state.post, raw, ag, goal, act, split,

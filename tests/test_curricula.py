@@ -147,8 +147,8 @@ def test_propose_vmap_equals_each_seed(base_states, name):
     if prog.curriculum.observes:  # give the observers something of their own to use
         ep = lambda s: curricula.Episodes(  # noqa: E731
             goal=s.goals, success=jnp.arange(4) % 2 == 0,
-            obs0=jnp.ones((4, prog.O)) * s.goals[:1, :1], ag=s.pool.ag[:4],
-            slot=jnp.arange(4, dtype=jnp.int32))
+            obs=jnp.ones((4, prog.T + 1, prog.O)) * s.goals[0, 0], ag=s.pool.ag[:4],
+            slot=jnp.arange(4, dtype=jnp.int32), steps=jnp.full((4,), prog.T, jnp.int32))
         pairs = [(p, prog.curriculum.observe(p, s, ep(s))) for p, s in pairs]
     states = [s for _, s in pairs]
     one = jax.jit(prog.propose)
@@ -301,14 +301,15 @@ def test_hgg_propose_moves_toward_g_plus(base_states):
     pool = state.pool.replace(ag=jnp.asarray(ag), valid=jnp.asarray(valid))
     obs0 = np.zeros((8, prog.O), np.float32)
     obs0[:, :2] = ag[:, 0]
+    raw = np.repeat(obs0[:, None], T + 1, axis=1)
     state = prog.curriculum.observe(prog, state.replace(pool=pool), curricula.Episodes(
-        goal=state.goals, success=jnp.zeros((8,), bool), obs0=jnp.asarray(obs0),
-        ag=jnp.asarray(ag), slot=jnp.arange(8, dtype=jnp.int32)))
+        goal=state.goals, success=jnp.zeros((8,), bool), obs=jnp.asarray(raw),
+        ag=jnp.asarray(ag), slot=jnp.arange(8, dtype=jnp.int32),
+        steps=jnp.full((8,), T, jnp.int32)))
     np.testing.assert_array_equal(np.asarray(state.curriculum_state.start_obs), obs0)
     new, m = jax.jit(prog.propose)(state)
     goals = np.asarray(new.goals)
     # V from the critic by hand (twin min at the deterministic action, clipped)
-    raw = np.repeat(obs0[:, None], T + 1, axis=1)
     obs = prog.policy_obs(jnp.asarray(raw), jnp.repeat(jnp.asarray(ag[:, :1]), T + 1, axis=1),
                           jnp.asarray(ag)).reshape(-1, prog.O + 4)
     a = sac.act(state.sac, obs, jax.random.PRNGKey(0), True)
@@ -376,9 +377,10 @@ def test_currot_moves_only_with_success(base_states, success):
         # synthetic outcomes: an episode at each particle, all with the same success
         parts = state.curriculum_state.particles
         ep = curricula.Episodes(goal=parts, success=jnp.full(parts.shape[:1], success > 0),
-                                obs0=jnp.zeros((parts.shape[0], prog.O)),
+                                obs=jnp.zeros((parts.shape[0], prog.T + 1, prog.O)),
                                 ag=jnp.zeros((parts.shape[0], prog.T + 1, 2)),
-                                slot=jnp.full(parts.shape[:1], 8, jnp.int32))
+                                slot=jnp.full(parts.shape[:1], 8, jnp.int32),
+                                steps=jnp.full(parts.shape[:1], prog.T, jnp.int32))
         before = np.asarray(parts)
         state, m = propose(observe(state, ep))
         after = np.asarray(state.curriculum_state.particles)

@@ -244,7 +244,8 @@ def _episodes(goal, success, prog, steps=None):
     if steps is None:
         steps = np.where(success, SUCCESS_STEPS, prog.T)
     return curricula.Episodes(goal=jnp.asarray(goal), success=jnp.asarray(success),
-                              obs0=jnp.zeros((E, prog.O)), ag=jnp.zeros((E, prog.T + 1, 2)),
+                              obs=jnp.zeros((E, prog.T + 1, prog.O)),
+                              ag=jnp.zeros((E, prog.T + 1, 2)),
                               slot=jnp.full((E,), 8, jnp.int32),
                               steps=jnp.asarray(steps, jnp.int32))
 
@@ -260,7 +261,7 @@ def _return_np(steps, success, gamma):
 
 def test_competence_is_the_discounted_sparse_return(base_state):
     """Through `observe`, each episode's stored competence equals the explicit discounted sum
-    of its sparse rewards, scaled by 1 − γ; "success" gives 0/1; "return" without steps fails."""
+    of its sparse rewards, scaled by 1 − γ; "success" gives 0/1."""
     prog = Program(SMALL)
     gamma = float(base_state.hp.gamma)
     steps = np.array([1, 7, 100, 100, 55, 3, 100, 20])
@@ -274,8 +275,6 @@ def test_competence_is_the_discounted_sparse_return(base_state):
     ep = _episodes(goal, success, prog, steps)
     np.testing.assert_array_equal(np.asarray(alpgmm.competence(ep, gamma, "success")),
                                   success.astype(np.float32))
-    with pytest.raises(ValueError, match="steps"):
-        alpgmm.competence(ep.replace(steps=None), gamma, "return")
 
 
 def _with_history(prog, state, goal, success, seed, batch=20, steps=None):

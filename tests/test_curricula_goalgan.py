@@ -408,9 +408,10 @@ def test_program_goals_stay_free(program, base_state):
 def _episodes(program, goal, success):
     E = goal.shape[0]
     return curricula.Episodes(goal=jnp.asarray(goal), success=jnp.asarray(success),
-                              obs0=jnp.zeros((E, program.O)),
+                              obs=jnp.zeros((E, program.T + 1, program.O)),
                               ag=jnp.zeros((E, program.T + 1, 2)),
-                              slot=jnp.zeros((E,), jnp.int32))
+                              slot=jnp.zeros((E,), jnp.int32),
+                              steps=jnp.full((E,), program.T, jnp.int32))
 
 
 def test_observe_and_propose_vmap_equal_each_seed(program, base_state):

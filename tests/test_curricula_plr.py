@@ -281,8 +281,8 @@ def _episodes(prog, seed, E=6, on_walk=True):
     steps = first.copy()
     steps[3], steps[5] = min(37, first[3]), 0
     return curricula.Episodes(goal=jnp.asarray(goal), success=jnp.asarray(succ.any(1)),
-                              obs0=jnp.asarray(obs[:, 0]), ag=jnp.asarray(ag),
-                              slot=jnp.full((E,), 8, jnp.int32), obs=jnp.asarray(obs),
+                              obs=jnp.asarray(obs), ag=jnp.asarray(ag),
+                              slot=jnp.full((E,), 8, jnp.int32),
                               steps=jnp.asarray(steps, jnp.int32))
 
 
@@ -308,12 +308,6 @@ def test_score_equals_a_float64_forward_pass(prog, states):
     assert np.max(np.abs(got0 - got)) > 1e-2
 
 
-def test_level_scores_need_the_trajectories(prog, states):
-    eps = _episodes(prog, 0).replace(obs=None)
-    with pytest.raises(ValueError, match=r"Episodes\.obs"):
-        plr.level_scores(prog, states[0], eps)
-
-
 # ---- the trainer ---------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class _Spy(plr.PLR):
@@ -325,8 +319,8 @@ class _Spy(plr.PLR):
 
 
 def test_collect_passes_trajectories_and_scores_them(states):
-    """Through `Program.collect`: Episodes.obs holds every step (obs0 first, the point's
-    position as ag), Σ steps is what the main buffer received, each episode's steps run to
+    """Through `Program.collect`: Episodes.obs holds every step (the point's position as
+    ag), Σ steps is what the main buffer received, each episode's steps run to
     its first success (or T), and the buffer holds the float64 scores of those episodes as
     the naive update loop places them."""
     prog = Program(PLR_TINY)
@@ -339,7 +333,6 @@ def test_collect_passes_trajectories_and_scores_them(states):
     obs, ag, steps = np.asarray(eps.obs), np.asarray(eps.ag), np.asarray(eps.steps)
     E, T = PLR_TINY.num_envs, prog.T
     assert obs.shape == (E, T + 1, prog.O) and steps.dtype == np.int32
-    np.testing.assert_array_equal(obs[:, 0], np.asarray(eps.obs0))
     np.testing.assert_array_equal(obs[..., :2], ag)
     assert int(new.main.size) - int(state.main.size) == steps.sum()
     goal = np.asarray(eps.goal)

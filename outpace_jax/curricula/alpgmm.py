@@ -129,8 +129,6 @@ def competence(episodes: Episodes, gamma: float | jax.Array, kind: str) -> jax.A
         return success
     if kind != "return":
         raise ValueError(f"competence kind={kind!r}; expected 'return' or 'success'")
-    if episodes.steps is None:
-        raise ValueError("competence 'return' needs Episodes.steps")
     misses = jnp.maximum(episodes.steps.astype(jnp.float32) - success, 0.0)
     return -(1.0 - jnp.power(jnp.asarray(gamma, jnp.float32), misses))
 

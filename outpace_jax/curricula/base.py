@@ -28,21 +28,23 @@ class Episodes:
     """What one `collect` saw, for curricula that learn from outcomes (E episodes).
 
     goal: [E, G] the goal each episode started with; success: [E] bool, whether the episode
-    reached that goal (before any post-success goal switch); obs0: [E, O] raw observation at
-    t = 0; ag: [E, T+1, G] achieved goals; slot: int32 [E] the trajectory pool slot each
-    episode was written to (`curriculum.pool_slots`; P where the pool dropped it); obs:
-    [E, T+1, O] raw observations of every step (obs[:, 0] is obs0); steps: int32 [E] the
-    transitions made on the episode's own goal, those the main buffer gets (up to and
-    including the first success, none from a NaN-recovery jump on). obs and steps are None
-    where a caller that needs neither leaves them out."""
+    reached that goal (before any post-success goal switch); obs: [E, T+1, O] raw observations
+    of every step; ag: [E, T+1, G] achieved goals; slot: int32 [E] the trajectory pool slot
+    each episode was written to (`curriculum.pool_slots`; P where the pool dropped it); steps:
+    int32 [E] the transitions made on the episode's own goal, those the main buffer gets (up to
+    and including the first success, none from a NaN-recovery jump on)."""
 
     goal: jax.Array
     success: jax.Array
-    obs0: jax.Array
+    obs: jax.Array
     ag: jax.Array
     slot: jax.Array
-    obs: jax.Array | None = None
-    steps: jax.Array | None = None
+    steps: jax.Array
+
+    @property
+    def obs0(self) -> jax.Array:
+        """[E, O] the raw observation at t = 0."""
+        return self.obs[:, 0]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -224,10 +224,7 @@ def positive_value_loss(values: jax.Array, reward: jax.Array, done: jax.Array,
 
 def level_scores(program: Program, state: TrainState, episodes: Episodes) -> jax.Array:
     """S [E] of the E episodes (`positive_value_loss` on the critic's values of their own
-    goal, SAC's reward `Program.rewards` and success as done); needs `Episodes.obs` and
-    `Episodes.steps`."""
-    if episodes.obs is None or episodes.steps is None:
-        raise ValueError("PLR's score needs Episodes.obs [E, T+1, O] and Episodes.steps [E]")
+    goal, SAC's reward `Program.rewards` and success as done)."""
     E, T1, D = episodes.obs.shape  # D: the raw observation's width
     G = episodes.goal.shape[-1]
     goal = jnp.broadcast_to(episodes.goal[:, None], (E, T1, G))
