@@ -262,6 +262,26 @@ def auto_reset(
     return select(state.done > 0, fresh, state)
 
 
+def random_rollout(env: GoalEnv, key: jax.Array, batch: int, steps: int,
+                   record: Callable[[State], Any] = lambda state: None
+                   ) -> tuple[State, State, Any]:
+    """Reset `batch` envs, then `steps` uniform random actions in the action box →
+    (reset State, final State, `record` of the State after each step, stacked [steps, ...]).
+    What random exploration reaches: the envs' benchmarks, the candidate "moved" check and
+    GoalGAN's pretraining data."""
+    k_reset, k_act = jax.random.split(key)
+    start = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
+
+    def body(state, k):
+        a = jax.random.uniform(k, (batch, env.action_size), minval=env.action_low[None],
+                               maxval=env.action_high[None])
+        state = jax.vmap(env.step)(state, a)
+        return state, record(state)
+
+    final, recorded = jax.lax.scan(body, start, jax.random.split(k_act, steps))
+    return start, final, recorded
+
+
 def select(mask: jax.Array, new: Any, old: Any) -> Any:
     """`new` where `mask` is set, else `old`, leaf by leaf over two pytrees of the same structure
     (States, `mjx.Data`); `mask` is the leaves' leading shape ([E] for a batch, [] per env

@@ -52,23 +52,12 @@ def make_program(env: envs_mjx.GoalEnv, batch: int, steps: int, raw: bool = Fals
 
         return jax.jit(run_raw)
 
-    return jax.jit(lambda key: random_rollout(env, key, batch, steps)[1:])
+    def run(key):  # the final State and the successes summed over every step (no trajectory)
+        _, final, succ = envs_mjx.random_rollout(env, key, batch, steps,
+                                                 lambda s: jnp.sum(s.info["success"]))
+        return final, jnp.sum(succ)
 
-
-def random_rollout(env: envs_mjx.GoalEnv, key: jax.Array, batch: int, steps: int):
-    """Reset `batch` envs, then `steps` uniform random actions in the action box →
-    (reset State, final State, sum of successes over the steps)."""
-    k_reset, k_act = jax.random.split(key)
-    start = jax.vmap(env.reset)(jax.random.split(k_reset, batch))
-
-    def body(state, k):
-        a = jax.random.uniform(k, (batch, env.action_size), minval=env.action_low[None],
-                               maxval=env.action_high[None])
-        state = jax.vmap(env.step)(state, a)
-        return state, jnp.sum(state.info["success"])
-
-    final, succ = jax.lax.scan(body, start, jax.random.split(k_act, steps))
-    return start, final, jnp.sum(succ)
+    return jax.jit(run)
 
 
 def bench_one(

@@ -42,7 +42,6 @@ import numpy as np
 from scipy.stats import binomtest
 
 import envs_mjx
-from experiments.bench_envs import random_rollout
 from experiments.benchutil import write_csv
 from outpace_jax.config import ENV_CONSTANTS
 
@@ -102,7 +101,7 @@ def ours(name: str, episodes: int, seed: int, batch: int) -> np.ndarray:
 
     @jax.jit
     def run(key: jax.Array) -> jax.Array:
-        start, final, _ = random_rollout(env, key, batch, env.horizon)
+        start, final, _ = envs_mjx.random_rollout(env, key, batch, env.horizon)
         return jnp.linalg.norm(final.info["achieved_goal"] - start.info["achieved_goal"], axis=-1)
 
     keys = jax.random.split(jax.random.key(seed), -(-episodes // batch))

@@ -52,6 +52,7 @@ import numpy as np
 import optax
 from flax import struct
 
+import envs_mjx
 from outpace_jax import batching
 from outpace_jax.curricula.base import Curriculum, Episodes
 from outpace_jax.curricula.uniform import free_test, goal_box, sample_free
@@ -243,19 +244,11 @@ def draw_goals(rng: jax.Array, gan: Gan, gen_params, old_goal: jax.Array, old_va
 def visited_goals(program: Program, rng: jax.Array, n: int = PRETRAIN_SAMPLES) -> jax.Array:
     """Achieved goals [R·(T+1), G] of R = ⌈n / (T+1)⌉ episodes of uniform random actions from
     fresh resets, every step's (the paper's pretraining on goals the initial policy reaches)."""
-    env, T = program.env, program.T
+    T = program.T
     R = -(-n // (T + 1))
-    k_reset, k_act = jax.random.split(rng)
-    es = jax.vmap(env.reset)(jax.random.split(k_reset, R))
-
-    def step(es, key):
-        a = jax.random.uniform(key, (R, program.A), minval=env.action_low[None],
-                               maxval=env.action_high[None])
-        es = jax.vmap(env.step)(es, a)
-        return es, es.info["achieved_goal"]
-
-    first = es.info["achieved_goal"]
-    _, ag = jax.lax.scan(step, es, jax.random.split(k_act, T))
+    start, _, ag = envs_mjx.random_rollout(program.env, rng, R, T,
+                                           lambda s: s.info["achieved_goal"])
+    first = start.info["achieved_goal"]
     return jnp.concatenate([first[None], ag], axis=0).reshape(R * (T + 1), -1)
 
 
