@@ -45,16 +45,16 @@ from outpace_jax.trainer import Program, Runner, schedule
 class Args(TrainArgs):
     """A sweep: --seeds N --grid name=v1,v2 ... plus any training flag."""
 
-    seeds: int = 4
-    grid: tuple[str, ...] = ()
+    seeds: int = 4  # seeds per setting (first: --seed)
+    grid: tuple[str, ...] = ()  # NAME=V1,V2 … per field; settings are their product
     out: str | None = None  # sweep directory (continue one with --resume DIR)
     members: Literal["vmap", "map"] = "vmap"
     """How the program loops over members: "vmap" (fast) or "map" (each member bit for bit
     its seed alone on CPU, with XLA_FLAGS=--xla_cpu_max_isa=AVX; see trainer.over_members)."""
     coordinator: str | None = None
     """HOST:PORT of process 0 in a sweep over several processes (hosts)."""
-    num_processes: int | None = None
-    process_id: int | None = None
+    num_processes: int | None = None  # processes (hosts) of a multi-process sweep
+    process_id: int | None = None  # this process's index in it, 0 … num_processes − 1
     distributed: bool = False
     """Join a multi-process sweep with what --coordinator/--num-processes/--process-id leave
     unset taken from the cluster (SLURM, Open MPI, TPU, JAX_COORDINATOR_ADDRESS, …)."""

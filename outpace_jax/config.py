@@ -136,7 +136,7 @@ class TrainConfig:
     """Everything that shapes the program. `None` means "the env's or preset's default"
     (resolved by `resolve`)."""
 
-    env: str = "PointUMaze"
+    env: str = "PointUMaze"  # the env's registered name (envs_mjx.names())
     # KEY=VALUE overrides of the env's own config, e.g. ("preset=warp",): AntUMaze on MuJoCo Warp
     env_options: tuple[str, ...] = ()
     preset: Literal["paper", "official"] = "paper"  # the paper's text, or the reference code's
@@ -149,27 +149,29 @@ class TrainConfig:
     num_envs: int = 1
     num_goals: int = 20  # K curriculum goals per proposal
     goal_every_rounds: int = 20  # rounds per proposal: every 20 episodes with E = 1
-    seed_steps: int | None = None
+    seed_steps: int | None = None  # random-action env steps before SAC learns (None: env's)
     utd: float = 1.0  # SAC updates per env step
-    batch_size: int = 512
-    sac_hidden: tuple[int, ...] = (512, 512, 512)
+    batch_size: int = 512  # SAC minibatch
+    sac_hidden: tuple[int, ...] = (512, 512, 512)  # SAC actor and critic hidden widths
     sac_dtype: Literal["float32", "bfloat16"] = "float32"  # SAC matmul dtype (params stay f32)
+    # SAC's α: "sac" Adam on log α (paper), "clipped" the reference's fixed-step rule (None:
+    # the preset's)
     temperature_rule: Literal["sac", "clipped"] | None = None
     # Every buffer is a FIFO of transitions (replay.py). B_f is a recent window of the main
     # buffer's data (10k transitions U/N, 20k Spiral, 50k Ant, 30k Sawyer); the post-success
     # buffer has B_f's capacity in the reference (None: that).
     buffer_capacity: int = 3_000_000  # main buffer, transitions
-    post_capacity: int | None = None
-    bf_capacity: int | None = None
-    future_p: float = 0.8
-    post_frac: float = 0.2
-    f_ensemble: int = 5
-    f_hidden: tuple[int, ...] = (64, 64)
-    f_activation: Literal["relu", "tanh"] | None = None
+    post_capacity: int | None = None  # post-success buffer, transitions (None: B_f's)
+    bf_capacity: int | None = None  # B_f, transitions (None: the env's)
+    future_p: float = 0.8  # HER: share of goals relabelled from the episode's future
+    post_frac: float = 0.2  # share of each SAC batch from the post-success buffer
+    f_ensemble: int = 5  # f_φ ensemble members
+    f_hidden: tuple[int, ...] = (64, 64)  # f_φ hidden widths
+    f_activation: Literal["relu", "tanh"] | None = None  # f_φ's (None: the preset's)
     f_every: int = 1000  # env steps between f_φ blocks (at multiples ≥ seed_steps)
     f_first_step: int | None = None  # an extra first block (None: seed_steps // 2, reference)
-    f_steps: int = 10
-    f_batch: int = 512
+    f_steps: int = 10  # f_φ updates per block
+    f_batch: int = 512  # f_φ minibatch, from B_f
     # None: the curriculum's default, "potential" (f_φ-shaped) for OUTPACE and "sparse" for the
     # baselines, which learn no f_φ (the paper's baselines are SAC + HER on the sparse reward).
     reward: Literal["potential", "sparse"] | None = None
@@ -189,23 +191,26 @@ class TrainConfig:
     cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
     cnml_every: int = 3000  # env steps between meta-NML epochs (at multiples ≥ seed_steps)
     cnml_first_step: int | None = None  # env step of the first (cnml_first_epochs) epochs
-    cnml_first_epochs: int = 3
+    cnml_first_epochs: int = 3  # meta-NML epochs at cnml_first_step
     cnml_points: int = 512  # points per epoch → 2·points tasks
     cnml_outer_points: int = 1023  # per class in the outer set (REFERENCE §2: 1023 + the query)
-    cnml_second_order: bool = True
+    cnml_second_order: bool = True  # meta-NML's outer gradient through its inner step
     # Per class in the finetune context of each p_CNML call (reference: a fresh set of
     # 1,024 G+ samples with replacement and 1,024 main-buffer achieved goals per call, from
     # which each query and label draws its 63 points without replacement).
     cnml_context_points: int = 1024
     num_outcomes: int = 100  # |G+| examples
+    # law of the noise on the G+ examples (None: the preset's)
     outcome_noise_law: Literal["uniform", "normal"] | None = None
-    pool_trajectories: int = 100
-    candidate_stride: int | None = None
+    pool_trajectories: int = 100  # trajectories in the curriculum's candidate pool
+    candidate_stride: int | None = None  # every n-th pool state a candidate (None: env's)
+    # the curriculum cost's terms: both (Eq. 11), or one of them (the paper's ablations)
     cost: Literal["outpace", "only_cnml", "only_f"] = "outpace"
-    # objective: uses c. The temporal-distance term v(s) is −f(ag₀, s) in the "official"
-    # form (reference, then min-max scaled) and f(s, s) − f(ag₀, s) in "paper" / "objective":
-    # f is goal-conditioned, so each candidate s has its own offset f(s, s), which the
-    # paper-form reward subtracts too; unanchored, the cost would rank candidates by it.
+    # How the cost is formed ("objective": Eq. 10 with the guidance constant c). The
+    # temporal-distance term v(s) is −f(ag₀, s) in the "official" form (reference, then min-max
+    # scaled) and f(s, s) − f(ag₀, s) in "paper" / "objective": f is goal-conditioned, so each
+    # candidate s has its own offset f(s, s), which the paper-form reward subtracts too;
+    # unanchored, the cost would rank candidates by it.
     cost_form: Literal["paper", "objective", "official"] | None = None
     matcher: Literal["auction", "sinkhorn", "hungarian", "scipy"] = "auction"  # Eq. 11's solver
     # Which curriculum proposes the goals (`outpace_jax.curricula`): OUTPACE (Alg. 1) or one of
@@ -309,14 +314,14 @@ class TrainConfig:
     plr_replay_rate: float = 0.55  # PLR: probability that a goal is replayed from the buffer
     plr_beta: float = 0.15  # PLR: temperature β of the rank prioritisation h = 1/rank
     plr_rho: float = 0.45  # PLR: weight ρ of the staleness distribution in the replay mix
-    # PLR: λ of the score's GAE over the critic's one-step TD errors (the PLR authors' code's
-    # --gae_lambda default; 0 scores by the mean positive one-step TD error alone)
+    # PLR: λ of the score's GAE over the critic's one-step TD errors (the default of the PLR
+    # authors' gae_lambda flag; 0 scores by the mean positive one-step TD error alone)
     plr_gae_lambda: float = 0.95
     explore_every: int = 10  # post-success goal switch period
-    explore_candidates: int = 10
-    explore_filter_step: int = 2048
-    eval_every: int = 10_000
-    eval_episodes: int = 10
+    explore_candidates: int = 10  # post-success: candidate goals per switch
+    explore_filter_step: int = 2048  # post-success: env step from which p_CNML ranks them
+    eval_every: int = 10_000  # env steps between evaluations at the final goal
+    eval_episodes: int = 10  # episodes per evaluation
     # host side
     checkpoint_every: int = 100_000  # env steps between checkpoints (host side)
     run_dir: str | None = None  # where metrics, plots and checkpoints go (host side)

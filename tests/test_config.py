@@ -90,15 +90,17 @@ def test_removed_fields_and_one_constants_table():
                    "AntUMaze": 1e-8, "SawyerPegPush": 1e-2, "SawyerPegPickPlace": 1e-2}
 
 
-def test_every_flag_help_is_its_own(capsys, monkeypatch):
+@pytest.mark.parametrize("cli", ["train", "sweep"])
+def test_every_flag_help_is_its_own(cli, capsys, monkeypatch):
     """tyro gives a field without its own comment the comment of the field above it, so a
-    flag's help could describe another flag; no two flags may share a help text."""
+    flag's help could describe another flag; no two flags may share a help text, and every
+    flag has one."""
+    import importlib
     import re
 
     import tyro
 
-    from experiments.train import Args
-
+    Args = importlib.import_module(f"experiments.{cli}").Args
     monkeypatch.setenv("COLUMNS", "400")
     with pytest.raises(SystemExit):
         tyro.cli(Args, args=["--help"])
@@ -116,7 +118,7 @@ def test_every_flag_help_is_its_own(capsys, monkeypatch):
     texts: dict[str, list[str]] = {}
     for f, h in helps.items():
         text = re.sub(r"\(default: .*\)$", "", h).strip()
-        if text:
-            texts.setdefault(text, []).append(f)
+        texts.setdefault(text, []).append(f)
+    assert texts.pop("", []) == [], "flags without a help text"
     shared = {t: fs for t, fs in texts.items() if len(fs) > 1}
     assert not shared, shared
