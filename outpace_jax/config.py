@@ -96,6 +96,8 @@ class HParams:
     goal_noise: jnp.ndarray
     reward_max: jnp.ndarray  # upper clip of the shaped reward (inf: none), any reward form
     reward_margin: jnp.ndarray  # the shaped reward's margin above its reference point
+    critic_target_min: jnp.ndarray  # bounds of SAC's TD target (±inf: none)
+    critic_target_max: jnp.ndarray
     f_adam_eps: jnp.ndarray  # f_φ's Adam ε: the env's SAC ε, as in the reference
 
 
@@ -154,6 +156,12 @@ class TrainConfig:
     batch_size: int = 512  # SAC minibatch
     sac_hidden: tuple[int, ...] = (512, 512, 512)  # SAC actor and critic hidden widths
     sac_dtype: Literal["float32", "bfloat16"] = "float32"  # SAC matmul dtype (params stay f32)
+    # Remedies for a critic that bootstraps on its own overestimates, neither in the reference
+    # (off in both presets): LayerNorm on the critics' hidden layers, and bounds on the TD
+    # target, e.g. [r_min, r_max] / (1 − γ) of the reward form (also hyperparameters).
+    critic_layer_norm: bool = False  # LayerNorm in SAC's critics
+    critic_target_min: float = -math.inf  # lower bound of SAC's TD target (−inf: none)
+    critic_target_max: float = math.inf  # upper bound of SAC's TD target (inf: none)
     # SAC's α: "sac" Adam on log α (paper), "clipped" the reference's fixed-step rule (None:
     # the preset's)
     temperature_rule: Literal["sac", "clipped"] | None = None
@@ -347,6 +355,9 @@ class TrainConfig:
                 raise ValueError(f"{name}={v} must be non-negative")
         if self.utd < 0:
             raise ValueError(f"utd={self.utd} must be >= 0")
+        if not self.critic_target_min < self.critic_target_max:  # also False for a NaN
+            raise ValueError(f"critic_target_min={self.critic_target_min} must be below "
+                             f"critic_target_max={self.critic_target_max}")
         if not 0.0 <= self.future_p <= 1.0:
             raise ValueError(f"future_p={self.future_p} must be in [0, 1]")
         if not 0.0 <= self.post_frac < 1.0:
@@ -476,6 +487,8 @@ def default_hparams(config: TrainConfig) -> HParams:
         goal_noise=c.goal_noise,
         reward_max=config.reward_max,
         reward_margin=config.reward_margin,
+        critic_target_min=config.critic_target_min,
+        critic_target_max=config.critic_target_max,
         f_adam_eps=c.adam_eps,
     )
     return HParams(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})

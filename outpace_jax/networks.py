@@ -73,6 +73,9 @@ class MLP(nn.Module):
     out: output width.
     activation: a name from ACTIVATIONS or a callable.
     gain: orthogonal-init gain of every layer (reference: 1.0).
+    layer_norm: LayerNorm (learned scale and offset, ε 1e-5) on each hidden layer's
+    pre-activation (not in the reference; a remedy for critics that bootstrap on their own
+    overestimates, as each hidden layer's scale is fixed whatever the inputs).
     dtype: matmul/activation dtype (None: float32). Parameters stay float32 and the output is
     float32 either way; bfloat16 trades precision for matmul throughput on accelerators.
     """
@@ -82,6 +85,7 @@ class MLP(nn.Module):
     activation: str | Callable = "relu"
     gain: float = 1.0
     dtype: jnp.dtype | None = None
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
@@ -90,6 +94,8 @@ class MLP(nn.Module):
         for i, width in enumerate(self.hidden):
             x = nn.Dense(width, kernel_init=init, bias_init=nn.initializers.zeros,
                          dtype=self.dtype, name=f"Dense_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(epsilon=1e-5, dtype=self.dtype, name=f"LayerNorm_{i}")(x)
             x = act(x)
         out = nn.Dense(self.out, kernel_init=init, bias_init=nn.initializers.zeros,
                        dtype=self.dtype, name=f"Dense_{len(self.hidden)}")(x)

@@ -74,6 +74,7 @@ class SACConfig:
     log_std_max: float = 2.0
     target_entropy: float | None = None  # None -> −action_size
     compute_dtype: str = "float32"  # "bfloat16": bf16 matmuls, float32 params/optimiser/losses
+    critic_layer_norm: bool = False  # LayerNorm in the critics' hidden layers (not reference)
 
     def __post_init__(self):
         if self.temperature_rule not in _TEMPERATURE_RULES:
@@ -114,6 +115,10 @@ class SACHParams:
     alpha_step: float = 1e-5  # "clipped" rule step
     alpha_min: float = 1e-3  # "clipped" rule bounds
     alpha_max: float = 0.5
+    # Bounds of the critic's TD target (±inf: none, the reference). A target outside what the
+    # rewards allow, e.g. [r_min, r_max] / (1 − γ), can only come from the critic's own error.
+    target_min: float = -math.inf
+    target_max: float = math.inf
 
 
 @struct.dataclass
@@ -166,7 +171,8 @@ def _actor_net(config: SACConfig, action_size: int) -> MLP:
 
 
 def _critic_net(config: SACConfig) -> MLP:
-    return MLP(config.hidden, 1, config.activation, dtype=_dtype(config))
+    return MLP(config.hidden, 1, config.activation, dtype=_dtype(config),
+               layer_norm=config.critic_layer_norm)
 
 
 def _dtype(config: SACConfig):
@@ -307,7 +313,8 @@ def _check_batch(state: SACState, batch: Transition) -> None:
 
 
 def critic_target(state: SACState, batch: Transition, noise: jax.Array) -> jax.Array:
-    """y = r + γ(1 − done)(min_i Q̄_i(s′, a′) − α log π(a′|s′)), a′ = squash(μ + σ·noise).
+    """y = r + γ(1 − done)(min_i Q̄_i(s′, a′) − α log π(a′|s′)), a′ = squash(μ + σ·noise),
+    clipped to [target_min, target_max] (the hyperparameters; ±inf leave y as it is).
 
     batch: Transition with B rows; noise: [B, A] standard normal -> y [B] (no gradient).
     """
@@ -316,7 +323,7 @@ def critic_target(state: SACState, batch: Transition, noise: jax.Array) -> jax.A
     q_next = q_values(cfg, state.target_critic_params, batch.next_obs, a_next)
     v_next = jnp.min(q_next, axis=0) - jnp.exp(state.log_alpha) * logp_next
     y = batch.reward + hp.gamma * (1.0 - batch.done) * v_next
-    return jax.lax.stop_gradient(y)
+    return jax.lax.stop_gradient(jnp.clip(y, hp.target_min, hp.target_max))
 
 
 def _critic_update(state: SACState, batch: Transition, rng: jax.Array):

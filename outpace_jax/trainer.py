@@ -141,7 +141,7 @@ class Program:
         self._goal_center, self._goal_width = center, wide
         self.sac_config = sac.SACConfig(
             hidden=config.sac_hidden, temperature_rule=config.temperature_rule,
-            compute_dtype=config.sac_dtype)
+            compute_dtype=config.sac_dtype, critic_layer_norm=config.critic_layer_norm)
         self.f_config = potential.PotentialConfig(
             ensemble=config.f_ensemble, hidden=config.f_hidden,
             activation=config.f_activation, reward_form=config.reward_form)
@@ -172,7 +172,9 @@ class Program:
         cfg, env = self.config, self.env
         ks = jax.random.split(rng, 8)
         sac_hp = sac.SACHParams(lr=hp.sac_lr, adam_eps=hp.sac_adam_eps, gamma=hp.gamma,
-                                tau=hp.tau, alpha_init=hp.alpha_init)
+                                tau=hp.tau, alpha_init=hp.alpha_init,
+                                target_min=hp.critic_target_min,
+                                target_max=hp.critic_target_max)
         # f_φ sees scaled goals, so the raw-space target noise (REFERENCE §2) is scaled too.
         f_hp = potential.PotentialHParams(
             lr=hp.f_lr, lam=hp.lam, bound=hp.lipschitz_bound,

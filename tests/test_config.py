@@ -122,3 +122,12 @@ def test_every_flag_help_is_its_own(cli, capsys, monkeypatch):
     assert texts.pop("", []) == [], "flags without a help text"
     shared = {t: fs for t, fs in texts.items() if len(fs) > 1}
     assert not shared, shared
+
+
+@pytest.mark.parametrize("lo,hi", [(0.0, 0.0), (1.0, -1.0), (math.nan, 0.0), (-1.0, math.nan)])
+def test_critic_target_bounds_must_be_an_interval(lo, hi):
+    with pytest.raises(ValueError, match=f"critic_target_min={lo}"):
+        TrainConfig(critic_target_min=lo, critic_target_max=hi)
+    hp = cfg.default_hparams(TrainConfig(critic_target_min=-100.0, critic_target_max=0.0))
+    assert (float(hp.critic_target_min), float(hp.critic_target_max)) == (-100.0, 0.0)
+    assert math.isinf(float(cfg.default_hparams(TrainConfig()).critic_target_max))

@@ -72,15 +72,14 @@ def test_log_prob_integrates_to_one():
     assert abs(total - 1.0) < 2e-3
 
 
-def test_critic_target_matches_hand_computation(small_state):
+def _target_case(small_state):
+    """(state with α 0.7 and distinct target params, batch, noise, float64 numpy target)."""
     st = small_state.replace(log_alpha=jnp.log(jnp.float32(0.7)))
     # distinct target params so the test notices online/target mix-ups
     st = st.replace(target_critic_params=jax.tree.map(lambda p: 0.9 * p + 0.01,
                                                       st.critic_params))
     batch = _batch(jax.random.PRNGKey(4))
     noise = jax.random.normal(jax.random.PRNGKey(5), batch.action.shape)
-    y = np.asarray(sac.critic_target(st, batch, noise), np.float64)
-
     cfg = st.config
     x = np.asarray(batch.next_obs, np.float64)
     out = _np_mlp(st.actor_params, x)
@@ -96,8 +95,53 @@ def test_critic_target_matches_hand_computation(small_state):
         p_i = jax.tree.map(lambda v, i=i: v[i], st.target_critic_params)
         qs.append(_np_mlp(p_i, xa)[:, 0])
     v = np.minimum(qs[0], qs[1]) - 0.7 * logp
-    ref = np.asarray(batch.reward) + 0.99 * (1 - np.asarray(batch.done)) * v
+    return st, batch, noise, np.asarray(batch.reward) + 0.99 * (1 - np.asarray(batch.done)) * v
+
+
+def test_critic_target_matches_hand_computation(small_state):
+    st, batch, noise, ref = _target_case(small_state)
+    y = np.asarray(sac.critic_target(st, batch, noise), np.float64)
     np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-4)
+
+
+def test_critic_target_bounds_clip_the_hand_computed_target(small_state):
+    st, batch, noise, ref = _target_case(small_state)
+    lo, hi = np.quantile(ref, [0.3, 0.7])
+    st = st.replace(hparams=st.hparams.replace(target_min=jnp.float32(lo),
+                                               target_max=jnp.float32(hi)))
+    y = np.asarray(sac.critic_target(st, batch, noise), np.float64)
+    assert (ref < lo).sum() >= 3 and (ref > hi).sum() >= 3  # both bounds bind
+    np.testing.assert_allclose(y, np.clip(ref, lo, hi), rtol=1e-4, atol=1e-4)
+
+
+def test_critic_layer_norm_matches_numpy():
+    """q_values with LayerNorm on the hidden layers against a float64 forward pass: each
+    hidden pre-activation normalised over its features (biased variance, ε 1e-5), then
+    scaled and shifted by the learned parameters (random here, so both matter)."""
+    cfg = sac.SACConfig(hidden=(16, 8), critic_layer_norm=True)
+    st = sac.init(jax.random.PRNGKey(7), cfg, OBS, A)
+    keys = iter(jax.random.split(jax.random.PRNGKey(8), 16))
+    params = jax.tree.map(lambda p: p + 0.3 * jax.random.normal(next(keys), p.shape),
+                          st.critic_params)
+    assert "LayerNorm_0" in params["params"] and "LayerNorm_1" in params["params"]
+    batch = _batch(jax.random.PRNGKey(9))
+    q = np.asarray(sac.q_values(cfg, params, batch.obs, batch.action), np.float64)
+    x0 = np.concatenate([np.asarray(batch.obs), np.asarray(batch.action)], -1).astype(np.float64)
+    for i in range(2):
+        layers = jax.tree.map(lambda v, i=i: np.asarray(v[i], np.float64), params)["params"]
+        x = x0
+        for j in range(3):
+            x = x @ layers[f"Dense_{j}"]["kernel"] + layers[f"Dense_{j}"]["bias"]
+            if j < 2:
+                ln = layers[f"LayerNorm_{j}"]
+                x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-5)
+                x = np.maximum(x * ln["scale"] + ln["bias"], 0.0)
+        np.testing.assert_allclose(q[i], x[:, 0], rtol=1e-4, atol=1e-4)
+    # without the flag the same weights give other values (the norm is really applied)
+    plain = sac.SACConfig(hidden=(16, 8))
+    dense_only = {"params": {k: v for k, v in params["params"].items() if k.startswith("Dense")}}
+    q_plain = np.asarray(sac.q_values(plain, dense_only, batch.obs, batch.action))
+    assert np.max(np.abs(q_plain - q)) > 0.1
 
 
 def _assert_trees_close(a, b, rtol=1e-4, atol=1e-5):
