@@ -12,7 +12,9 @@
 # skipped (DONE marker); compiled programs are cached in $WORK/jax_cache. EXTRA is passed on
 # to every sweep.
 # Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
-# member's metrics, config and the summaries, re-packed every 20 s.
+# member's metrics, config and the summaries, re-packed every 20 s; at the end jax_cache.tgz,
+# the compiled programs (when under 15 MiB), so that a run on a fresh machine with the same
+# card skips its compiles once they are unpacked into $WORK/jax_cache.
 # A main buffer of 1M transitions holds a whole run of up to 1M steps, so it changes nothing
 # against the preset's 3M but saves memory and checkpoint time. The meta-NML outer set is 255
 # points per class (the reference: 1,023), which makes each epoch about 4x cheaper.
@@ -59,6 +61,8 @@ done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
 wait
 sync_out
+(cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .) \
+  && [ "$(stat -c %s "$OUT/jax_cache.tgz")" -lt 15728640 ] || rm -f "$OUT/jax_cache.tgz"
 for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur <<< "$run"
   n=$(name "$env" "$preset" "$cur")
