@@ -17,6 +17,8 @@ from typing import Literal
 import jax.numpy as jnp
 from flax import struct
 
+from outpace_jax.potential import default_margin
+
 
 @dataclasses.dataclass(frozen=True)
 class EnvConstants:
@@ -469,8 +471,7 @@ def resolve(config: TrainConfig) -> TrainConfig:
         config = dataclasses.replace(
             config, reward_max=math.inf if config.reward_form == "official" else 0.0)
     if config.reward_margin is None:
-        config = dataclasses.replace(
-            config, reward_margin=0.1 if config.reward_form == "official" else 0.0)
+        config = dataclasses.replace(config, reward_margin=default_margin(config.reward_form))
     return config
 
 

@@ -59,9 +59,15 @@ __all__ = [
     "train_block",
     "refresh_stats",
     "reward",
+    "default_margin",
 ]
 
 _REWARD_FORMS = ("paper", "official", "scaled")
+
+
+def default_margin(form: str) -> float:
+    """The reward form's own margin: the reference's max + 0.1 for "official", else none."""
+    return 0.1 if form == "official" else 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -279,7 +285,7 @@ def reward(state: PotentialState, next_ag: jax.Array, goal: jax.Array,
     0)."""
     form = state.config.reward_form
     if margin is None:
-        margin = 0.1 if form == "official" else 0.0
+        margin = default_margin(form)
     f = value(state, next_ag, goal)
     ref = state.stat_max if form == "official" else value(state, goal, goal)
     if form == "paper":
