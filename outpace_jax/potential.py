@@ -25,8 +25,9 @@ Paper vs reference code (REFERENCE §2):
   grows like the number of steps to the goal (tens per step in a maze), which a γ = 0.99
   critic struggles to regress; this keeps the paper's reference point f(g, g) and removes the
   scale. The margin m (`reward`'s argument, any form) raises the reference point: a constant
-  cost of m / (2(std + 0.1)) per step on top of f's difference. The official form's m = 0.1 is
-  such a cost; it is what keeps the official reward near −1 per step while f is still flat.
+  cost of m / (2(std + 0.1)) per step on top of f's difference. The official form has such a
+  cost anyway: its reference point, the sample max over all goals, lies above f(g, g) (and its
+  m = 0.1 adds to that), which keeps the official reward near −1 per step.
 
 Inputs are whatever the caller passes (the trainer first applies the goal-space scaling of
 REFERENCE §2).
