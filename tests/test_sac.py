@@ -14,13 +14,17 @@ OBS, A = 6, 2
 
 
 def _np_mlp(params, x, act=lambda z: np.maximum(z, 0.0)):
-    layers = params["params"]
-    n = len(layers)
+    """float64 forward pass; a hidden layer with a LayerNorm_i entry is normalised over its
+    features (biased variance, ε 1e-5), then scaled and shifted, before the activation."""
+    layers = jax.tree.map(lambda v: np.asarray(v, np.float64), params["params"])
+    n = sum(name.startswith("Dense_") for name in layers)
     for i in range(n):
-        w = np.asarray(layers[f"Dense_{i}"]["kernel"], np.float64)
-        b = np.asarray(layers[f"Dense_{i}"]["bias"], np.float64)
-        x = x @ w + b
+        x = x @ layers[f"Dense_{i}"]["kernel"] + layers[f"Dense_{i}"]["bias"]
         if i < n - 1:
+            if f"LayerNorm_{i}" in layers:
+                ln = layers[f"LayerNorm_{i}"]
+                x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-5)
+                x = x * ln["scale"] + ln["bias"]
             x = act(x)
     return x
 
@@ -128,15 +132,8 @@ def test_critic_layer_norm_matches_numpy():
     q = np.asarray(sac.q_values(cfg, params, batch.obs, batch.action), np.float64)
     x0 = np.concatenate([np.asarray(batch.obs), np.asarray(batch.action)], -1).astype(np.float64)
     for i in range(2):
-        layers = jax.tree.map(lambda v, i=i: np.asarray(v[i], np.float64), params)["params"]
-        x = x0
-        for j in range(3):
-            x = x @ layers[f"Dense_{j}"]["kernel"] + layers[f"Dense_{j}"]["bias"]
-            if j < 2:
-                ln = layers[f"LayerNorm_{j}"]
-                x = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + 1e-5)
-                x = np.maximum(x * ln["scale"] + ln["bias"], 0.0)
-        np.testing.assert_allclose(q[i], x[:, 0], rtol=1e-4, atol=1e-4)
+        twin = jax.tree.map(lambda v, i=i: v[i], params)
+        np.testing.assert_allclose(q[i], _np_mlp(twin, x0)[:, 0], rtol=1e-4, atol=1e-4)
     # without the flag the same weights give other values (the norm is really applied)
     plain = sac.SACConfig(hidden=(16, 8))
     dense_only = {"params": {k: v for k, v in params["params"].items() if k.startswith("Dense")}}
