@@ -17,7 +17,7 @@ from typing import Literal
 import jax.numpy as jnp
 from flax import struct
 
-from outpace_jax.potential import default_margin
+from outpace_jax.potential import default_margin, default_reward_max
 
 
 @dataclasses.dataclass(frozen=True)
@@ -468,8 +468,7 @@ def resolve(config: TrainConfig) -> TrainConfig:
     if config.f_first_step is None:
         config = dataclasses.replace(config, f_first_step=config.seed_steps // 2)
     if config.reward_max is None:
-        config = dataclasses.replace(
-            config, reward_max=math.inf if config.reward_form == "official" else 0.0)
+        config = dataclasses.replace(config, reward_max=default_reward_max(config.reward_form))
     if config.reward_margin is None:
         config = dataclasses.replace(config, reward_margin=default_margin(config.reward_form))
     return config

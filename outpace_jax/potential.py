@@ -36,6 +36,7 @@ REFERENCE §2).
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -61,6 +62,7 @@ __all__ = [
     "refresh_stats",
     "reward",
     "default_margin",
+    "default_reward_max",
 ]
 
 _REWARD_FORMS = ("paper", "official", "scaled")
@@ -69,6 +71,12 @@ _REWARD_FORMS = ("paper", "official", "scaled")
 def default_margin(form: str) -> float:
     """The reward form's own margin: the reference's max + 0.1 for "official", else none."""
     return 0.1 if form == "official" else 0.0
+
+
+def default_reward_max(form: str) -> float:
+    """The reward form's own upper clip: none for "official" (the reference clips nothing);
+    0 for "paper" and "scaled", whose reward f(s′, g) − f(g, g) is ≤ 0 where f is exact."""
+    return math.inf if form == "official" else 0.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -95,6 +95,11 @@ class SACConfig:
             raise ValueError(f"compute_dtype={self.compute_dtype!r}; expected float32 or bfloat16")
 
     @property
+    def matmul_dtype(self):
+        """The networks' matmul dtype (flax `dtype`): bf16, or None for the params' float32."""
+        return jnp.bfloat16 if self.compute_dtype == "bfloat16" else None
+
+    @property
     def period(self) -> int:
         """Length of the static update pattern used by `update_block`."""
         return math.lcm(self.actor_update_every, self.target_update_every)
@@ -167,16 +172,12 @@ class SACState:
 
 
 def _actor_net(config: SACConfig, action_size: int) -> MLP:
-    return MLP(config.hidden, 2 * action_size, config.activation, dtype=_dtype(config))
+    return MLP(config.hidden, 2 * action_size, config.activation, dtype=config.matmul_dtype)
 
 
 def _critic_net(config: SACConfig) -> MLP:
-    return MLP(config.hidden, 1, config.activation, dtype=_dtype(config),
+    return MLP(config.hidden, 1, config.activation, dtype=config.matmul_dtype,
                layer_norm=config.critic_layer_norm)
-
-
-def _dtype(config: SACConfig):
-    return jnp.bfloat16 if config.compute_dtype == "bfloat16" else None
 
 
 def _hidden_from_params(params) -> tuple[int, ...]:
@@ -196,7 +197,8 @@ def _out_size(params) -> int:
 def _actor_dist(config: SACConfig, actor_params, obs: jax.Array):
     """obs [..., O] -> (mu [..., A], log_std [..., A])."""
     out_size = _out_size(actor_params)
-    net = MLP(_hidden_from_params(actor_params), out_size, config.activation, dtype=_dtype(config))
+    net = MLP(_hidden_from_params(actor_params), out_size, config.activation,
+              dtype=config.matmul_dtype)
     out = net.apply(actor_params, obs)
     mu, raw = jnp.split(out, 2, axis=-1)
     lo, hi = config.log_std_min, config.log_std_max

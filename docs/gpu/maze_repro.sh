@@ -1,9 +1,11 @@
 #!/bin/bash
 # The point-maze reproduction on one GPU, from the repository root:
 #   bash docs/gpu/maze_repro.sh
-# RUNS lists ENV:PRESET:ENV_STEPS[:CURRICULUM] (CURRICULUM default: outpace, see
+# RUNS lists ENV:PRESET:ENV_STEPS[:CURRICULUM[:FLAGS]] (CURRICULUM default: outpace, see
 # outpace_jax/curricula; any env works, e.g. AntUMaze:official:1000000 or
-# PointUMaze:official:100000:hgg); each is one sweep program of SEEDS seeds (default 5) at the
+# PointUMaze:official:100000:hgg; FLAGS: that program's own sweep flags, comma-separated,
+# e.g. PointUMaze:paper:50000::--reward-margin=1.0, which also name its directory); each is
+# one sweep program of SEEDS seeds (default 5) at the
 # reference's update ratio (one SAC update per env step, one episode per round), evaluated every
 # 2,000 env steps on 10 episodes at the final goal. The programs run side by side on the card
 # (an equal share of 90% of its memory each), time-boxed to what is left of END seconds (default
@@ -27,11 +29,17 @@ export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-$(cd "$WORK" && p
 END=${END:-560}
 RUNS=${RUNS:-"PointUMaze:official:100000 PointNMaze:official:250000 PointSpiralMaze:official:600000"}
 todo=()
-# The run's directory (and log) name: env-preset, plus the curriculum when it is not outpace.
-name() { echo "$1-$2${3:+-$3}" | sed 's/-outpace$//'; }
+# The run's directory (and log) name: env-preset, plus the curriculum when it is not outpace,
+# plus the program's own flags (e.g. -reward-margin=1.0).
+name() {
+  local n="$1-$2"
+  [ -n "$3" ] && [ "$3" != outpace ] && n="$n-$3"
+  [ -n "$4" ] && n="$n-$(echo "$4" | tr ',' '_' | sed 's/--//g')"
+  echo "$n"
+}
 for run in $RUNS; do
-  IFS=: read -r env preset steps cur <<< "$run"
-  [ -f "$WORK/$(name "$env" "$preset" "$cur")/DONE" ] || todo+=("$run")
+  IFS=: read -r env preset steps cur flags <<< "$run"
+  [ -f "$WORK/$(name "$env" "$preset" "$cur" "$flags")/DONE" ] || todo+=("$run")
 done
 [ ${#todo[@]} -gt 0 ] || { echo "nothing left to run in $WORK"; exit 0; }
 FRAC=$(python3 -c "print(round(0.9 / ${#todo[@]}, 2))")
@@ -43,8 +51,8 @@ sync_out() {
     -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
 for run in "${todo[@]}"; do
-  IFS=: read -r env preset steps cur <<< "$run"
-  n=$(name "$env" "$preset" "$cur")
+  IFS=: read -r env preset steps cur flags <<< "$run"
+  n=$(name "$env" "$preset" "$cur" "$flags")
   dir="$WORK/$n"
   if compgen -G "$dir/checkpoints/*" > /dev/null; then
     where="--resume $dir"
@@ -55,7 +63,7 @@ for run in "${todo[@]}"; do
      --env "$env" --preset "$preset" --seeds "${SEEDS:-5}" --total-env-steps "$steps" \
      --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
      --curriculum "${cur:-outpace}" --checkpoint-every 100000000 --time-limit-s "$LIMIT" \
-     $where ${EXTRA:-} >> "$OUT/$n.log" 2>&1
+     $where ${EXTRA:-} ${flags//,/ } >> "$OUT/$n.log" 2>&1
    grep -q "time limit" <(tail -c 4000 "$OUT/$n.log") || touch "$dir/DONE") &
 done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
@@ -64,7 +72,7 @@ sync_out
 (cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .) \
   && [ "$(stat -c %s "$OUT/jax_cache.tgz")" -lt 15728640 ] || rm -f "$OUT/jax_cache.tgz"
 for run in "${todo[@]}"; do
-  IFS=: read -r env preset steps cur <<< "$run"
-  n=$(name "$env" "$preset" "$cur")
+  IFS=: read -r env preset steps cur flags <<< "$run"
+  n=$(name "$env" "$preset" "$cur" "$flags")
   echo "== $n"; tr '\r' '\n' < "$OUT/$n.log" | grep -v "warp" | tail -n 9
 done

@@ -208,8 +208,7 @@ def pick_candidates(rng: jax.Array, weights: jax.Array) -> tuple[jax.Array, jax.
 def member_net(program: Program) -> Member:
     """The members' network of `program`'s config (matmuls in SAC's dtype)."""
     cfg = program.config
-    dtype = jnp.bfloat16 if cfg.sac_dtype == "bfloat16" else None
-    return Member(tuple(cfg.vds_hidden), cfg.vds_activation, dtype)
+    return Member(tuple(cfg.vds_hidden), cfg.vds_activation, program.sac_config.matmul_dtype)
 
 
 @dataclasses.dataclass(frozen=True)
