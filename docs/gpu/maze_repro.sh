@@ -3,8 +3,8 @@
 #   bash docs/gpu/maze_repro.sh
 # RUNS lists ENV:PRESET:ENV_STEPS[:CURRICULUM[:FLAGS]] (CURRICULUM default: outpace, see
 # outpace_jax/curricula; any env works, e.g. AntUMaze:official:1000000 or
-# PointUMaze:official:100000:hgg; FLAGS: that program's own sweep flags, comma-separated,
-# e.g. PointUMaze:paper:50000::--reward-margin=1.0, which also name its directory); each is
+# PointUMaze:official:100000:hgg; FLAGS: that program's own sweep flags joined by +,
+# e.g. PointUMaze:paper:50000::--grid+reward_margin=0.3,1.0, which also name its directory); each is
 # one sweep program of SEEDS seeds (default 5) at the
 # reference's update ratio (one SAC update per env step, one episode per round), evaluated every
 # 2,000 env steps on 10 episodes at the final goal. The programs run side by side on the card
@@ -30,11 +30,11 @@ END=${END:-560}
 RUNS=${RUNS:-"PointUMaze:official:100000 PointNMaze:official:250000 PointSpiralMaze:official:600000"}
 todo=()
 # The run's directory (and log) name: env-preset, plus the curriculum when it is not outpace,
-# plus the program's own flags (e.g. -reward-margin=1.0).
+# plus the program's own flags (e.g. -grid_reward_margin=0.3_1.0).
 name() {
   local n="$1-$2"
   [ -n "$3" ] && [ "$3" != outpace ] && n="$n-$3"
-  [ -n "$4" ] && n="$n-$(echo "$4" | tr ',' '_' | sed 's/--//g')"
+  [ -n "$4" ] && n="$n-$(echo "$4" | sed 's/--//g; s/[+,]/_/g')"
   echo "$n"
 }
 for run in $RUNS; do
@@ -63,7 +63,7 @@ for run in "${todo[@]}"; do
      --env "$env" --preset "$preset" --seeds "${SEEDS:-5}" --total-env-steps "$steps" \
      --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
      --curriculum "${cur:-outpace}" --checkpoint-every 100000000 --time-limit-s "$LIMIT" \
-     $where ${EXTRA:-} ${flags//,/ } >> "$OUT/$n.log" 2>&1
+     $where ${EXTRA:-} ${flags//+/ } >> "$OUT/$n.log" 2>&1
    grep -q "time limit" <(tail -c 4000 "$OUT/$n.log") || touch "$dir/DONE") &
 done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
