@@ -195,8 +195,9 @@ class TrainConfig:
     reward_max: float | None = None
     # Margin m added to the shaped reward's reference point, any form: a constant cost of
     # m / (2(σ + 0.1)) per step in the normalised forms (potential.py). Also the hyperparameter
-    # of the same name. None: the form's own, 0.1 for "official" (the reference's max + 0.1),
-    # 0 for "paper" and "scaled".
+    # of the same name. None: the form's own (potential.default_margin): 0.1 for "official"
+    # (the reference's max + 0.1), 0.3 for "scaled" (without a cost per step of that size the
+    # paper preset's agent does not learn to reach its goals), 0 for "paper".
     reward_margin: float | None = None
     cnml_hidden: tuple[int, ...] = (2048, 2048)  # meta-NML classifier hidden widths
     cnml_every: int = 3000  # env steps between meta-NML epochs (at multiples ≥ seed_steps)

@@ -69,8 +69,16 @@ _REWARD_FORMS = ("paper", "official", "scaled")
 
 
 def default_margin(form: str) -> float:
-    """The reward form's own margin: the reference's max + 0.1 for "official", else none."""
-    return 0.1 if form == "official" else 0.0
+    """The reward form's own margin: the reference's max + 0.1 for "official"; 0.3 for "scaled"
+    (the paper preset's), a cost per step of the official form's size (≈ 1 at the measured
+    σ ≈ 0.05); none for the raw "paper" form.
+
+    Why "scaled" needs one: a success ends the episode for the critic (done = success), so the
+    goal is worth reaching only while the per-step cost exceeds what continuing earns. With
+    f(s′, g) − f(g, g) alone the reward is ≈ −0.1 per step, below SAC's entropy bonus α·H, and
+    the agent learns to linger: on the CPU (docs/RESULTS.md) the curriculum stalled with m = 0
+    and m = 0.1 and moved with 0.3 and 1.0 in every seed."""
+    return {"official": 0.1, "scaled": 0.3}.get(form, 0.0)
 
 
 def default_reward_max(form: str) -> float:

@@ -69,10 +69,12 @@ def test_default_hparams_resolves_its_config():
             np.testing.assert_array_equal(getattr(hp, f.name), getattr(hp_resolved, f.name))
     assert float(cfg.default_hparams(TrainConfig()).reward_max) == 0.0
     assert math.isinf(float(cfg.default_hparams(TrainConfig(preset="official")).reward_max))
-    # the reward's margin: the reference's max + 0.1 in the official form, none in the others
+    # the reward's margin: the reference's max + 0.1 in the official form, 0.3 in the paper
+    # preset's "scaled" form, none in the raw paper form
     assert float(cfg.default_hparams(TrainConfig(preset="official")).reward_margin) == \
         pytest.approx(0.1)
-    assert float(cfg.default_hparams(TrainConfig()).reward_margin) == 0.0
+    assert float(cfg.default_hparams(TrainConfig()).reward_margin) == pytest.approx(0.3)
+    assert float(cfg.default_hparams(TrainConfig(reward_form="paper")).reward_margin) == 0.0
     assert float(cfg.default_hparams(TrainConfig(reward_margin=0.2)).reward_margin) == \
         pytest.approx(0.2)
     assert float(cfg.default_hparams(TrainConfig(env="PointSpiralMaze")).sac_adam_eps) == \

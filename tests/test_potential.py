@@ -115,7 +115,10 @@ def test_rewards(trained):
     np.testing.assert_allclose(np.asarray(potential.reward(off, batch.next_ag, batch.goal)),
                                want, rtol=1e-4, atol=1e-5)
     scaled = off.replace(config=dataclasses.replace(off.config, reward_form="scaled"))
-    np.testing.assert_allclose(np.asarray(potential.reward(scaled, batch.next_ag, batch.goal)),
+    np.testing.assert_allclose(  # its own margin 0.3: a cost per step (default_margin)
+        np.asarray(potential.reward(scaled, batch.next_ag, batch.goal)),
+        (f - fg - 0.3) / (2 * (f.std() + 0.1)), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(potential.reward(scaled, batch.next_ag, batch.goal, 0.0)),
                                (f - fg) / (2 * (f.std() + 0.1)), rtol=1e-4, atol=1e-5)
     # the margin raises the reference point of every form: a constant cost per step
     np.testing.assert_allclose(
