@@ -75,9 +75,10 @@ def default_margin(form: str) -> float:
 
     Why "scaled" needs one: a success ends the episode for the critic (done = success), so the
     goal is worth reaching only while the per-step cost exceeds what continuing earns. With
-    f(s′, g) − f(g, g) alone the reward is ≈ −0.1 per step, below SAC's entropy bonus α·H, and
-    the agent learns to linger: on the CPU (docs/RESULTS.md) the curriculum stalled with m = 0
-    and m = 0.1 and moved with 0.3 and 1.0 in every seed."""
+    f(s′, g) − f(g, g) alone the reward is ≈ −0.1 per step while f is far from its Lipschitz
+    bound: at first below SAC's entropy bonus α·H, later no larger than the critic's own
+    error, and the agent learns to linger. On the CPU (docs/RESULTS.md) the curriculum
+    stalled with m = 0 and m = 0.1 and moved with 0.3 and 1.0 in every seed."""
     return {"official": 0.1, "scaled": 0.3}.get(form, 0.0)
 
 

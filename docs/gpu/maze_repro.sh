@@ -3,14 +3,14 @@
 #   bash docs/gpu/maze_repro.sh
 # RUNS lists ENV:PRESET:ENV_STEPS[:CURRICULUM[:FLAGS]] (CURRICULUM default: outpace, see
 # outpace_jax/curricula; any env works, e.g. AntUMaze:official:1000000 or
-# PointUMaze:official:100000:hgg; FLAGS: that program's own sweep flags joined by +,
-# e.g. PointUMaze:paper:50000::--grid+reward_margin=0.3,1.0, which also name its directory); each is
-# one sweep program of SEEDS seeds (default 5) at the
-# reference's update ratio (one SAC update per env step, one episode per round), evaluated every
-# 2,000 env steps on 10 episodes at the final goal. The programs run side by side on the card
-# (an equal share of 90% of its memory each), time-boxed to what is left of END seconds (default
-# 560). A program that runs out of time leaves a checkpoint in $WORK/<env>-<preset>[-<curriculum>] (default
-# WORK=runs/maze_repro) and the next invocation with the same WORK resumes it; finished ones are
+# PointUMaze:official:100000:hgg; FLAGS: that program's own sweep flags joined by +, e.g.
+# PointUMaze:paper:50000::--grid+reward_margin=0.3,1.0, which also name its directory); each
+# is one sweep program of SEEDS seeds (default 5) at the reference's update ratio (one SAC
+# update per env step, one episode per round), evaluated every 2,000 env steps on 10 episodes
+# at the final goal. The programs run side by side on the card (an equal share of 90% of its
+# memory each), time-boxed to what is left of END seconds (default 560). A program that runs
+# out of time leaves a checkpoint in $WORK/<name> (default WORK=runs/maze_repro; <name> as
+# name() below) and the next invocation with the same WORK resumes it; finished ones are
 # skipped (DONE marker); compiled programs are cached in $WORK/jax_cache. EXTRA is passed on
 # to every sweep.
 # Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
