@@ -21,7 +21,8 @@ Paper vs reference code (REFERENCE §2):
   | "official": r = (f(s′, g) − (max + m)) / (2(std + 0.1)), m = 0.1, with max and std of f
   over a sample, set by `refresh_stats` (call it after each training block)
   | "scaled" (ours, not in either): the paper's difference on the official scale,
-  r = (f(s′, g) − (f(g, g) + m)) / (2(std + 0.1)), m = 0 by default. With b = 1 the paper form
+  r = (f(s′, g) − (f(g, g) + m)) / (2(std + 0.1)), m = 0.3 by default (`default_margin`
+  says why). With b = 1 the paper form
   grows like the number of steps to the goal (tens per step in a maze), which a γ = 0.99
   critic struggles to regress; this keeps the paper's reference point f(g, g) and removes the
   scale. The margin m (`reward`'s argument, any form) raises the reference point: a constant
@@ -299,8 +300,7 @@ def refresh_stats(state: PotentialState, values: jax.Array) -> PotentialState:
 def reward(state: PotentialState, next_ag: jax.Array, goal: jax.Array,
            margin: float | jax.Array | None = None) -> jax.Array:
     """Intrinsic reward: next_ag [..., G], goal [..., G] -> [...] (form from the config), with
-    the reference point raised by `margin` [] (None: the form's own, 0.1 for "official", else
-    0)."""
+    the reference point raised by `margin` [] (None: the form's own, `default_margin`)."""
     form = state.config.reward_form
     if margin is None:
         margin = default_margin(form)
