@@ -551,7 +551,10 @@ class Runner:
             lambda n: jax.jit(wrap(functools.partial(p.potential_block, n=n)), donate_argnums=0))
         self._cnml = jax.jit(wrap(functools.partial(p.cnml_train, epochs=1)), donate_argnums=0)
         self._eval = jax.jit(wrap(p.evaluate))
-        self.init = jax.jit(wrap(p.init), out_shardings=sharding)
+        # Committed to a device, like the leaves of a restored checkpoint (orbax commits
+        # them): a fresh and a resumed state then run the same compiled pieces.
+        placement = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        self.init = jax.jit(wrap(p.init), out_shardings=placement)
 
     def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
         return _round(state, plan, self._propose, lambda s, r: self._collect[r](s),

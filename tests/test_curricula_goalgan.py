@@ -502,6 +502,7 @@ def test_training_moves_generated_goals_to_the_goid_region():
         assert other(after).mean() < 0.05, region.__name__
 
 
+@pytest.mark.slow  # two 300-iteration GAN pretrainings: a non-default option's behaviour
 def test_start_pretraining_keeps_goals_near_the_start():
     """goalgan_pretrain="start": the GAN fits the achieved goals of random-action episodes from
     the resets, so its goals gather near the start (0, 0); after the same pretraining on

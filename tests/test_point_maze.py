@@ -355,7 +355,10 @@ def test_driving_into_walls_never_crosses_them(name, ro):
     assert np.abs(obs[..., 3:6]).max() < 200.0
 
 
-@pytest.mark.parametrize("name", NAMES)
+# One maze in the default suite: the batch code is the same for every layout (the Spiral has
+# the most walls); the other two run with the slow checks.
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "PointSpiralMaze"
+                                               else pytest.mark.slow) for n in NAMES])
 def test_env_in_batch_equals_env_alone(name, ro):
     """Env i of the batch of E = 256 against env i stepped alone (no vmap, one env at a time)
     and against env i at another row of a shuffled batch: no env's state leaks into another's.

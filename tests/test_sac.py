@@ -157,8 +157,8 @@ def test_vmap_over_seeds_and_hparams_equals_loop():
                for t in range(n_steps)]
     ukeys = [jax.random.split(jax.random.PRNGKey(20 + t), 4) for t in range(n_steps)]
 
-    init = lambda k, lr: sac.init(k, cfg, OBS, A, sac.SACHParams(lr=lr))
-    vs = jax.vmap(init)(keys, lrs)
+    init = jax.jit(lambda k, lr: sac.init(k, cfg, OBS, A, sac.SACHParams(lr=lr)))
+    vs = jax.jit(jax.vmap(init))(keys, lrs)
     vupdate = jax.jit(jax.vmap(sac.update))
     for t in range(n_steps):
         vs, vm = vupdate(vs, batches[t], ukeys[t])
