@@ -129,7 +129,12 @@ def test_rounds_run_and_resume_bit_identical(runner, tmp_path):
     fresh = runner.init(jax.random.PRNGKey(1), prog.default_hparams())
     restored, meta = checkpoint.restore(str(tmp_path), fresh)
     assert meta["round"] == 2
+    # The restored state runs the programs the fresh one compiled (same placement): no
+    # piece compiles again.
+    pieces = runner.pieces(schedule(TINY, 2).sac_updates, TINY.f_steps)
+    compiled = {k: f._cache_size() for k, f in pieces.items() if hasattr(f, "_cache_size")}
     _, again = run_rounds(runner, restored, [2])
+    assert {k: pieces[k]._cache_size() for k in compiled} == compiled
     assert cont[0].keys() == again[0].keys()
     for k in cont[0]:
         np.testing.assert_array_equal(cont[0][k], again[0][k], err_msg=k)
