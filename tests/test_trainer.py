@@ -259,7 +259,9 @@ def test_main_post_split_falls_at_the_first_success(runner):
     prog = runner.program
     state = runner.init(jax.random.PRNGKey(3), prog.default_hparams())
     # goals two units from the start: random walks reach some of them, not all
-    state = state.replace(goals=jnp.tile(jnp.array([[2.0, 0.0]]), (TINY.num_goals, 1)))
+    goals = jnp.tile(jnp.array([[2.0, 0.0]]), (TINY.num_goals, 1))
+    # placed like the rest of the state, so round 0 runs the programs already compiled
+    state = state.replace(goals=jax.device_put(goals, state.goals.sharding))
     state, m = runner.train_round(state, schedule(TINY, 0))  # round 0: one random collect
     main, post = state.main, state.post
     e = TINY.num_envs
