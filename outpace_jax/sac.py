@@ -314,6 +314,19 @@ def _check_batch(state: SACState, batch: Transition) -> None:
             raise ValueError(f"batch.{name} shape {got}, expected {shape}")
 
 
+def return_band(reward_min: jax.Array, reward_max: jax.Array,
+                gamma: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The range of discounted returns Σ_{t<n} γ^t r_t, n ≥ 1, with every r_t in
+    [reward_min, reward_max]: what a critic's Q may span, entropy term aside (an episode that
+    ends on success stops the bootstrap after one step; one that never does sums r/(1 − γ)).
+
+    Scalars or arrays of one shape -> (low, high) of that shape. With every reward negative the
+    highest return is reward_max itself (n = 1), not reward_max / (1 − γ).
+    """
+    h = 1.0 / (1.0 - gamma)
+    return jnp.minimum(reward_min, reward_min * h), jnp.maximum(reward_max, reward_max * h)
+
+
 def critic_target(state: SACState, batch: Transition, noise: jax.Array) -> jax.Array:
     """y = r + γ(1 − done)(min_i Q̄_i(s′, a′) − α log π(a′|s′)), a′ = squash(μ + σ·noise),
     clipped to [target_min, target_max] (the hyperparameters; ±inf leave y as it is).

@@ -378,8 +378,8 @@ class Program:
             cm = {}
             if self.curriculum.learns_values:  # its own learner, on the batches SAC just used
                 st, cm = self.curriculum.learn(self, st, batches, jax.random.fold_in(key, 1))
-            # What tells a critic that diverges on its own (|Q| far outside the band
-            # [r_min, r_max] / (1 − γ)) from one fed positive rewards, and where those come
+            # What tells a critic that diverges on its own (Q far outside the band of returns
+            # the seen rewards allow, below) from one fed positive rewards, and where those come
             # from: the main or post-success rows, relabelled goals or stored ones.
             r = batches.reward
             pos = r > 0
@@ -399,9 +399,8 @@ class Program:
         out.update({k: jnp.mean(v) for k, v in cmetrics.items()})
         out["sac/reward_max"] = jnp.max(metrics["reward_max"])
         out["sac/reward_min"] = jnp.min(metrics["reward_min"])
-        horizon_scale = 1.0 / (1.0 - state.hp.gamma)
-        out["sac/q_band_low"] = out["sac/reward_min"] * horizon_scale
-        out["sac/q_band_high"] = out["sac/reward_max"] * horizon_scale
+        out["sac/q_band_low"], out["sac/q_band_high"] = sac.return_band(
+            out["sac/reward_min"], out["sac/reward_max"], state.hp.gamma)
         return state, out
 
     def potential_block(self, state: TrainState, n: int) -> tuple[TrainState, dict]:

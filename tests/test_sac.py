@@ -118,6 +118,21 @@ def test_critic_target_bounds_clip_the_hand_computed_target(small_state):
     np.testing.assert_allclose(y, np.clip(ref, lo, hi), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("r_min,r_max", [(-2.0, -0.4), (-1.0, 0.5), (0.3, 1.5)])
+def test_return_band_spans_every_discounted_reward_sequence(r_min, r_max):
+    """Against enumeration: every sequence of 1..12 rewards, each r_min or r_max (the extremes
+    of a sum linear in each reward lie on those), γ = 0.5, whose tail beyond 12 steps is below
+    3e-4 of the largest reward."""
+    import itertools
+    gamma = 0.5
+    returns = [sum(r * gamma**t for t, r in enumerate(seq))
+               for n in range(1, 13) for seq in itertools.product((r_min, r_max), repeat=n)]
+    lo, hi = sac.return_band(jnp.float32(r_min), jnp.float32(r_max), jnp.float32(gamma))
+    tail = gamma**12 * 2 * max(abs(r_min), abs(r_max))
+    assert min(returns) - tail <= float(lo) <= min(returns) + 1e-6
+    assert max(returns) - 1e-6 <= float(hi) <= max(returns) + tail
+
+
 def test_critic_layer_norm_matches_numpy():
     """q_values with LayerNorm on the hidden layers against a float64 forward pass: each
     hidden pre-activation normalised over its features (biased variance, ε 1e-5), then

@@ -132,7 +132,8 @@ def test_rounds_run_and_resume_bit_identical(runner, tmp_path):
     # The restored state runs the programs the fresh one compiled (same placement): no
     # piece compiles again.
     pieces = runner.pieces(schedule(TINY, 2).sac_updates, TINY.f_steps)
-    compiled = {k: f._cache_size() for k, f in pieces.items() if hasattr(f, "_cache_size")}
+    pieces["evaluate"] = runner._eval  # the piece's own jitted function, not its wrapper
+    compiled = {k: f._cache_size() for k, f in pieces.items()}
     _, again = run_rounds(runner, restored, [2])
     assert {k: pieces[k]._cache_size() for k in compiled} == compiled
     assert cont[0].keys() == again[0].keys()
