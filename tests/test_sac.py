@@ -1,5 +1,6 @@
 """SAC: squashed-Gaussian log-prob, critic targets, vmap == loop, and a tiny task solved."""
 
+import itertools
 import math
 
 import jax
@@ -123,7 +124,6 @@ def test_return_band_spans_every_discounted_reward_sequence(r_min, r_max):
     """Against enumeration: every sequence of 1..12 rewards, each r_min or r_max (the extremes
     of a sum linear in each reward lie on those), γ = 0.5, whose tail beyond 12 steps is below
     3e-4 of the largest reward."""
-    import itertools
     gamma = 0.5
     returns = [sum(r * gamma**t for t, r in enumerate(seq))
                for n in range(1, 13) for seq in itertools.product((r_min, r_max), repeat=n)]
