@@ -23,7 +23,8 @@ import numpy as np
 from experiments.plot import load_records
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
-           "train/goal_to_final", "train/curriculum_success", "sac/q_mean", "sac/q_band_low",
+           "train/goal_to_final", "train/goal_to_final_min", "train/touched_final",
+           "train/curriculum_success", "sac/q_mean", "sac/q_band_low",
            "sac/q_band_high", "sac/reward_mean", "sac/reward_max", "sac/pos_main",
            "sac/pos_post", "sac/pos_relabelled", "sac/alpha", "sac/entropy", "f/stat_max",
            "f/stat_std", "f/wasserstein")

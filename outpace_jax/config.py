@@ -223,6 +223,13 @@ class TrainConfig:
     # candidate s has its own offset f(s, s), which the paper-form reward subtracts too;
     # unanchored, the cost would rank candidates by it.
     cost_form: Literal["paper", "objective", "official"] | None = None
+    # Cap each candidate's temporal-distance term at that of the G+ example it is matched to
+    # (an option of ours, off in both presets). Once p_CNML saturates near G+ (≈ 0.99 over a
+    # 2-unit disc on PointNMaze), the −L·v term alone ranks the states there, and it prefers
+    # the ones temporally *beyond* the desired outcomes: the N maze's goal sits 2 units from a
+    # dead-end corner, and every proposed goal ends up in that corner (docs/RESULTS.md). With
+    # the cap a state gains nothing for lying farther from the start than its goal.
+    cost_v_cap: bool = False
     matcher: Literal["auction", "sinkhorn", "hungarian", "scipy"] = "auction"  # Eq. 11's solver
     # Which curriculum proposes the goals (`outpace_jax.curricula`): OUTPACE (Alg. 1) or one of
     # the paper's baselines in the same trainer — "none" (SAC + HER on the final goal), "uniform"

@@ -104,7 +104,8 @@ def candidate_states(pool: TrajectoryPool, stride: int) -> jax.Array:
 
 
 def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.Array,
-               *, cost: str, form: str, f_scale: float, c: jax.Array = 4.0) -> jax.Array:
+               *, cost: str, form: str, f_scale: float, c: jax.Array = 4.0,
+               v_goals: jax.Array | None = None) -> jax.Array:
     """Cost matrix [K, N] of candidates (p_cand [N] = p_CNML(e=1|s), v_cand [N] = temporal
     distance from the start, −f(ag_0, s)) against goals (p_goals [K] = p_CNML(e=1|g+)).
 
@@ -113,28 +114,32 @@ def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.
                       w = −log(η_ucert(s) + c·η_guidance(s)) − L·v(s)  (Eq. 11 assumes c = 4)
     official:         w = −log p(s) − L·f_scale·v̂(s), v̂ min-max scaled to [−1, 1]
     cost="only_cnml" drops the v term, cost="only_f" the CNML term (paper §5.2 ablations).
+    v_goals [K] (the goals' own temporal distance, same units as v_cand): each edge's v term
+    becomes min(v(s), v(g+)), so a state temporally beyond its goal gains nothing over one
+    level with it (see TrainConfig.cost_v_cap).
     """
     if cost not in ("outpace", "only_cnml", "only_f"):
         raise ValueError(f"cost {cost!r}; choose 'outpace', 'only_cnml' or 'only_f'")
+    k, n = p_goals.shape[0], p_cand.shape[0]
+    v, vg, weight = v_cand, v_goals, L
     if form == "objective":
-        weight = 0.0 * L if cost == "only_cnml" else L
-        term = jnp.zeros_like(p_cand) if cost == "only_f" else -cnml.curriculum_objective(p_cand, c)
-        return jnp.broadcast_to((term - weight * v_cand)[None, :], (p_goals.shape[0],
-                                                                    p_cand.shape[0]))
-    if form == "paper":
-        v, weight = v_cand, L
-        y = p_goals
+        term = -cnml.curriculum_objective(p_cand, c)[None, :]
+    elif form == "paper":
+        term = cnml.curriculum_cost(p_cand, p_goals, jnp.zeros_like(v_cand), 0.0)
     elif form == "official":
         lo, hi = jnp.min(v_cand), jnp.max(v_cand)
-        v = 2.0 * (v_cand - lo) / jnp.maximum(hi - lo, 1e-8) - 1.0
-        weight = L * f_scale
-        y = jnp.ones_like(p_goals)  # CE with target 1 is −log p(s), whatever the goal
+        scale = lambda x: 2.0 * (x - lo) / jnp.maximum(hi - lo, 1e-8) - 1.0  # noqa: E731
+        v, vg, weight = scale(v_cand), None if v_goals is None else scale(v_goals), L * f_scale
+        # CE with target 1 is −log p(s), whatever the goal
+        term = cnml.curriculum_cost(p_cand, jnp.ones_like(p_goals), jnp.zeros_like(v_cand), 0.0)
     else:
         raise ValueError(f"cost form {form!r}; choose 'paper', 'objective' or 'official'")
+    v = v[None, :] if vg is None else jnp.minimum(v[None, :], vg[:, None])
     if cost == "only_f":
-        return jnp.broadcast_to(-weight * v[None, :], (p_goals.shape[0], v.shape[0]))
-    weight = 0.0 * weight if cost == "only_cnml" else weight
-    return cnml.curriculum_cost(p_cand, y, v, weight)
+        term = jnp.zeros_like(term)
+    elif cost == "only_cnml":
+        weight = 0.0 * weight
+    return jnp.broadcast_to(term - weight * v, (k, n))
 
 
 def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: str

@@ -78,6 +78,32 @@ def test_goal_costs_paper_formula():
         np.testing.assert_allclose(np.asarray(obj), np.broadcast_to(ref_obj, (2, 3)), rtol=1e-5)
 
 
+def test_goal_costs_cap_the_v_term_at_each_goal():
+    """cost_v_cap: edge (g+_k, s_n) gets min(v(s_n), v(g+_k)) in place of v(s_n); official
+    scales both with the candidates' min-max. Naive per-edge loop as the reference."""
+    p = jnp.array([0.3, 0.99, 0.98, 0.97])
+    v = jnp.array([1.0, 2.0, 4.0, 5.0])
+    pg = jnp.array([0.99, 0.6])
+    vg = jnp.array([3.0, 1.5])
+    L = 0.5
+    paper = np.asarray(curriculum.goal_costs(p, v, pg, jnp.float32(L), cost="outpace",
+                                             form="paper", f_scale=1.0, v_goals=vg))
+    off = np.asarray(curriculum.goal_costs(p, v, pg, jnp.float32(L), cost="outpace",
+                                           form="official", f_scale=2.0, v_goals=vg))
+    scale = lambda x: 2 * (x - 1.0) / 4.0 - 1  # noqa: E731  (v's min 1, max 5)
+    for k, (y, gv) in enumerate(zip(np.asarray(pg, np.float64), np.asarray(vg), strict=True)):
+        for n, (q, sv) in enumerate(zip(np.asarray(p, np.float64), np.asarray(v), strict=True)):
+            ce = -(y * np.log(q) + (1 - y) * np.log(1 - q))
+            np.testing.assert_allclose(paper[k, n], ce - L * min(sv, gv), rtol=1e-5)
+            np.testing.assert_allclose(off[k, n], -np.log(q) - L * 2.0 * min(scale(sv), scale(gv)),
+                                       rtol=1e-5, atol=1e-6)
+    # Without the cap the corner state (v = 5) wins goal 0 on the f term alone; with it, the
+    # state of highest p among those at least as far as the goal does.
+    uncapped = np.asarray(curriculum.goal_costs(p, v, pg, jnp.float32(L), cost="outpace",
+                                                form="paper", f_scale=1.0))
+    assert uncapped[0].argmin() == 3 and paper[0].argmin() == 2
+
+
 def test_propose_goals_matches_bruteforce():
     rng = np.random.default_rng(1)
     K, P, S = 3, 5, 4

@@ -41,14 +41,23 @@ class Outpace(Curriculum):
         p_all = program.p_cnml(state, jnp.concatenate([flat, goals_plus], axis=0), k2)
         p_cand, p_goals = p_all[: P * S], p_all[P * S:]
         start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
-        scaled = program.scale_goal(flat)
-        v = -potential.value(state.potential, program.scale_goal(start), scaled)
-        if cfg.cost_form != "official":  # anchored at f(s, s): see TrainConfig.cost_form
-            v = v + potential.value(state.potential, scaled, scaled)
-        cost = curriculum.goal_costs(p_cand, v, p_goals, state.hp.L, cost=cfg.cost,
-                                     form=cfg.cost_form,
+
+        def v_of(s0: jax.Array, s: jax.Array) -> jax.Array:  # temporal distance s0 → s
+            s = program.scale_goal(s)
+            v = -potential.value(state.potential, program.scale_goal(s0), s)
+            if cfg.cost_form != "official":  # anchored at f(s, s): see TrainConfig.cost_form
+                v = v + potential.value(state.potential, s, s)
+            return v
+
+        v_goals = None
+        if cfg.cost_v_cap:  # the G+ examples' own distance from the pool's mean start
+            w = state.pool.valid.astype(jnp.float32)[:, None]
+            s0 = jnp.sum(state.pool.ag[:, 0] * w, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
+            v_goals = v_of(jnp.broadcast_to(s0, goals_plus.shape), goals_plus)
+        cost = curriculum.goal_costs(p_cand, v_of(start, flat), p_goals, state.hp.L,
+                                     cost=cfg.cost, form=cfg.cost_form,
                                      f_scale=program.c.max_dis * (1.0 - state.hp.gamma),
-                                     c=state.hp.guidance_c)
+                                     c=state.hp.guidance_c, v_goals=v_goals)
         goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
                                                 state.pool.valid, cfg.matcher)
         # Until a trajectory has moved there is nothing to propose: keep the old goals.
