@@ -12,12 +12,13 @@ others (p_CNML saturated, the temporal-distance term deciding).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from outpace_jax import checkpoint, curriculum, potential
+from outpace_jax import checkpoint, curriculum
 from outpace_jax import sweep as sw
 from outpace_jax.trainer import Program, Runner, TrainState
 
@@ -41,34 +42,13 @@ def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
     return program, jax.tree.map(lambda x: x[member], state)
 
 
-def proposals(program: Program, st: TrainState, key: jax.Array) -> dict[str, np.ndarray]:
-    """Outpace.propose's goals [K, G] from st, without and with the cap, on one p_CNML draw."""
-    cfg = program.config
-    states = curriculum.candidate_states(st.pool, program.candidate_stride)
-    P, S, G = states.shape
-    flat = states.reshape(P * S, G)
-    k1, k2 = jax.random.split(key)
-    gp = st.outcomes[jax.random.choice(k1, st.outcomes.shape[0], (cfg.num_goals,),
-                                       replace=False)]
-    p_all = program.p_cnml(st, jnp.concatenate([flat, gp], axis=0), k2)
-    start = jnp.broadcast_to(st.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
-    w = st.pool.valid.astype(jnp.float32)[:, None]
-    s0 = jnp.sum(st.pool.ag[:, 0] * w, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
-
-    def v_of(a: jax.Array, s: jax.Array) -> jax.Array:
-        s = program.scale_goal(s)
-        v = -potential.value(st.potential, program.scale_goal(a), s)
-        return v if cfg.cost_form == "official" else v + potential.value(st.potential, s, s)
-
+def proposals(program: Program, st: TrainState) -> dict[str, np.ndarray]:
+    """The goals [K, G] the curriculum proposes from st, without and with the cap (the same
+    state, hence the same p_CNML draw)."""
     out = {}
-    for name, vg in (("no cap", None), ("cap", v_of(jnp.broadcast_to(s0, gp.shape), gp))):
-        cost = curriculum.goal_costs(
-            p_all[: P * S], v_of(start, flat), p_all[P * S:], st.hp.L, cost=cfg.cost,
-            form=cfg.cost_form, f_scale=program.c.max_dis * (1.0 - st.hp.gamma),
-            c=st.hp.guidance_c, v_goals=vg)
-        goals, _ = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
-                                            st.pool.valid, cfg.matcher)
-        out[name] = np.asarray(goals)
+    for name, cap in (("no cap", False), ("cap", True)):
+        prog = Program(dataclasses.replace(program.config, cost_v_cap=cap))
+        out[name] = np.asarray(prog.propose(st)[0].goals)
     return out
 
 
@@ -76,7 +56,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run_dir")
     ap.add_argument("--member", type=int, default=0)
-    ap.add_argument("--seed", type=int, default=0, help="key of the p_CNML draws")
+    ap.add_argument("--seed", type=int, default=0, help="key of the p_CNML draw on the pool")
     args = ap.parse_args()
     program, st = restore_member(args.run_dir, args.member)
     final = np.asarray(program.env.final_goal)
@@ -97,7 +77,7 @@ def main() -> None:
             print(f"| [{lo}, {hi}) | {m.sum()} | {p[m].mean():.3f} | {p[m].max():.3f} |")
     print(f"proposed goals (state): distance mean {dist(st.goals).mean():.2f}, "
           f"min {dist(st.goals).min():.2f}")
-    for name, goals in proposals(program, st, jax.random.fold_in(key, 1)).items():
+    for name, goals in proposals(program, st).items():
         print(f"re-proposed, {name}: distance mean {dist(goals).mean():.2f}, "
               f"min {dist(goals).min():.2f}, max {dist(goals).max():.2f}")
 
