@@ -226,7 +226,7 @@ class TrainConfig:
     # Cap each candidate's temporal-distance term at that of the G+ example it is matched to
     # (an option of ours, off in both presets). Once p_CNML saturates near G+ (≈ 0.99 over a
     # 2-unit disc on PointNMaze), the −L·v term alone ranks the states there, and it prefers
-    # the ones temporally *beyond* the desired outcomes: the N maze's goal sits 2 units from a
+    # the ones temporally *beyond* the desired outcomes: the N maze's goal sits 2.3 from a
     # dead-end corner, and every proposed goal ends up in that corner (docs/RESULTS.md). With
     # the cap a state gains nothing for lying farther from the start than its goal.
     cost_v_cap: bool = False
