@@ -324,13 +324,14 @@ class Program:
             rng=rng,
         )
         final = self.env.final_goal[None]
+        goal_to_final = jnp.linalg.norm(state.goals - final, axis=-1)  # [K]
         metrics = {
             "train/curriculum_success": jnp.mean(reached.astype(jnp.float32)),
-            "train/goal_to_final": jnp.mean(jnp.linalg.norm(state.goals - final, axis=-1)),
+            "train/goal_to_final": jnp.mean(goal_to_final),
             # The mean above is over K goals from K distinct trajectories (each is used once):
             # the nearest goal and the share of episodes that passed through the final goal's
             # success ball tell "the pool has not got there" from "few trajectories have".
-            "train/goal_to_final_min": jnp.min(jnp.linalg.norm(state.goals - final, axis=-1)),
+            "train/goal_to_final_min": jnp.min(goal_to_final),
             "train/touched_final": jnp.mean(jnp.any(jnp.linalg.norm(ag - final[:, None], axis=-1)
                                                     <= self.env.success_radius, axis=1)),
             "train/goal_from_start": jnp.mean(jnp.linalg.norm(
