@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.sweep import init_members
 from outpace_jax import checkpoint, curriculum
 from outpace_jax import sweep as sw
-from outpace_jax.trainer import Program, Runner, TrainState
+from outpace_jax.trainer import Program, TrainState
 
 BANDS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, np.inf)
 
@@ -35,9 +36,7 @@ def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
                       pad_to=meta["members"])
     if not 0 <= member < len(mems):
         raise SystemExit(f"--member {member}: the sweep has members 0..{len(mems) - 1}")
-    runner = Runner(program, batched=True, sharding=sw.member_sharding(len(mems)))
-    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
-    state = runner.init(keys, sw.stack_hparams(program.default_hparams(), mems))
+    _, state = init_members(program, mems, sw.member_sharding(len(mems)))
     state, _ = checkpoint.restore(run_dir, state)
     return program, jax.tree.map(lambda x: x[member], state)
 

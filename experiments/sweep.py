@@ -38,7 +38,7 @@ from experiments.train import Logger, config_of
 from outpace_jax import checkpoint
 from outpace_jax import sweep as sw
 from outpace_jax.config import TrainConfig
-from outpace_jax.trainer import Program, Runner, schedule
+from outpace_jax.trainer import Program, Runner, TrainState, schedule
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +68,19 @@ class Args(TrainArgs):
     included) before the sweep stops with an error."""
 
 
+def init_members(program: Program, mems: list[sw.Member], sharding: jax.sharding.Sharding,
+                 members: Literal["vmap", "map"] = "vmap") -> tuple[Runner, TrainState]:
+    """The Runner over `mems` and their initial TrainState (leading member axis, laid out by
+    `sharding`); refuses, before allocating, a program whose states do not fit the devices."""
+    runner = Runner(program, batched=True, sharding=sharding, members=members)
+    hp = sw.stack_hparams(program.default_hparams(), mems)
+    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    one_hp = jax.tree.map(lambda x: x[0], hp)
+    sw.check_memory(sw.state_bytes(program.init, keys[0], one_hp), len(mems))
+    keys, hp = sw.put_members((keys, hp), sharding)
+    return runner, runner.init(keys, hp)
+
+
 def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                 resume: bool = False, progress: bool = True, members: str = "vmap",
                 time_limit_s: float | None = None, sync_timeout_s: int = 1800) -> list[dict]:
@@ -88,14 +101,8 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         print(f"process {jax.process_index()} of {jax.process_count()} holds members "
               f"{sorted(mine)} of {len(mems)} (process 0 runs jax's coordination service)",
               flush=True)
-    runner = Runner(program, batched=True, sharding=sharding, members=members)
-    hp = sw.stack_hparams(program.default_hparams(), mems)
-    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
-    one_hp = jax.tree.map(lambda x: x[0], hp)
-    sw.check_memory(sw.state_bytes(program.init, keys[0], one_hp), len(mems))
-    keys, hp = sw.put_members((keys, hp), sharding)
     t0 = time.time()
-    state = runner.init(keys, hp)
+    runner, state = init_members(program, mems, sharding, members)
     start = 0
     failed = np.zeros(len(mems), bool)
     if resume:
