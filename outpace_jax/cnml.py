@@ -42,7 +42,8 @@ the learning rate as a pytree leaf of the state, ``tasks_per_step`` tasks ``vmap
 Outer loss per task: normalised weighted CE over ``n_outer`` positives + ``n_outer`` negatives
 (weights exp(−2.3‖x − q‖)) plus the query with its proposed label at weight 0.5.
 
-Curriculum helpers (paper Eq. 6, 7, 11): ``eta_ucert``, ``eta_guidance``, ``curriculum_cost``.
+Curriculum helpers (paper Eq. 6, 7, 11): ``eta_ucert``, ``eta_guidance``, ``soft_cross_entropy``,
+``curriculum_cost``.
 """
 
 from __future__ import annotations
@@ -633,20 +634,30 @@ def curriculum_objective(p: jnp.ndarray, c: float | jnp.ndarray = 4.0,
     return jnp.log(jnp.maximum(eta_ucert(p) + c * eta_guidance(p), eps))
 
 
-def curriculum_cost(p_candidates: jnp.ndarray, p_goals: jnp.ndarray, f_candidates: jnp.ndarray,
-                    L: float | jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
-    """Eq. 11 cost matrix w [K, N]: w[k, n] = CE(p(s_n); y = p(g+_k)) − L·f(s_n).
+def soft_cross_entropy(p_candidates: jnp.ndarray, p_goals: jnp.ndarray,
+                       eps: float = 1e-6) -> jnp.ndarray:
+    """Eq. 11's CE term [K, N]: CE(p(s_n); y = p(g+_k)) = −y log p − (1 − y) log(1 − p).
 
-    p_candidates [N] = p_CNML(e=1|s), p_goals [K] = p_CNML(e=1|g+), f_candidates [N] = f_φ(s).
-    CE is the binary cross-entropy with soft target y: −y log p − (1 − y) log(1 − p), with p
-    clipped to [eps, 1 − eps] (y is clipped the same way so that an exact 0/1 causes no NaN).
+    p_candidates [N] = p_CNML(e=1|s), p_goals [K] = p_CNML(e=1|g+); p is clipped to
+    [eps, 1 − eps] and y to [0, 1], so that an exact 0/1 causes no NaN.
     """
-    if p_candidates.ndim != 1 or f_candidates.shape != p_candidates.shape:
-        raise ValueError(f"p_candidates and f_candidates must be [N], got {p_candidates.shape} "
-                         f"and {f_candidates.shape}")
+    if p_candidates.ndim != 1:
+        raise ValueError(f"p_candidates must be [N], got {p_candidates.shape}")
     if p_goals.ndim != 1:
         raise ValueError(f"p_goals must be [K], got {p_goals.shape}")
     p = jnp.clip(p_candidates, eps, 1.0 - eps)[None, :]
     y = jnp.clip(p_goals, 0.0, 1.0)[:, None]
-    ce = -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
-    return ce - L * f_candidates[None, :]
+    return -(y * jnp.log(p) + (1.0 - y) * jnp.log1p(-p))
+
+
+def curriculum_cost(p_candidates: jnp.ndarray, p_goals: jnp.ndarray, f_candidates: jnp.ndarray,
+                    L: float | jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
+    """Eq. 11 cost matrix w [K, N]: w[k, n] = CE(p(s_n); y = p(g+_k)) − L·f(s_n).
+
+    p_candidates [N] = p_CNML(e=1|s), p_goals [K] = p_CNML(e=1|g+), f_candidates [N] = f_φ(s);
+    CE as in soft_cross_entropy.
+    """
+    if f_candidates.shape != p_candidates.shape:
+        raise ValueError(f"p_candidates and f_candidates must be [N], got {p_candidates.shape} "
+                         f"and {f_candidates.shape}")
+    return soft_cross_entropy(p_candidates, p_goals, eps) - L * f_candidates[None, :]

@@ -125,13 +125,13 @@ def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.
     if form == "objective":
         term = -cnml.curriculum_objective(p_cand, c)[None, :]
     elif form == "paper":
-        term = cnml.curriculum_cost(p_cand, p_goals, jnp.zeros_like(v_cand), 0.0)
+        term = cnml.soft_cross_entropy(p_cand, p_goals)
     elif form == "official":
         lo, hi = jnp.min(v_cand), jnp.max(v_cand)
         scale = lambda x: 2.0 * (x - lo) / jnp.maximum(hi - lo, 1e-8) - 1.0  # noqa: E731
         v, vg, weight = scale(v_cand), None if v_goals is None else scale(v_goals), L * f_scale
         # CE with target 1 is −log p(s), whatever the goal
-        term = cnml.curriculum_cost(p_cand, jnp.ones_like(p_goals), jnp.zeros_like(v_cand), 0.0)
+        term = cnml.soft_cross_entropy(p_cand, jnp.ones_like(p_goals))
     else:
         raise ValueError(f"cost form {form!r}; choose 'paper', 'objective' or 'official'")
     v = v[None, :] if vg is None else jnp.minimum(v[None, :], vg[:, None])

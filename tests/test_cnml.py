@@ -381,7 +381,11 @@ def test_curriculum_cost_matrix():
     ref = (-(p_g[:, None] * np.log(pc[None]) + (1 - p_g[:, None]) * np.log(1 - pc[None]))
            - 0.02 * f[None])
     np.testing.assert_allclose(w, ref, rtol=1e-4, atol=1e-4)
+    ce = np.asarray(cnml.soft_cross_entropy(jnp.asarray(p_c), jnp.asarray(p_g)))
+    np.testing.assert_allclose(ce, ref + 0.02 * f[None], rtol=1e-4, atol=1e-4)
     # A candidate the classifier calls a success costs less against a success goal.
     assert w[0, 1] < w[0, 0]
     with pytest.raises(ValueError, match="p_candidates"):
         cnml.curriculum_cost(jnp.zeros(3), jnp.zeros(2), jnp.zeros(4), 0.02)
+    with pytest.raises(ValueError, match="p_goals"):
+        cnml.soft_cross_entropy(jnp.zeros(3), jnp.zeros((2, 1)))

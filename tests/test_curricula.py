@@ -3,7 +3,6 @@ the baselines' config defaults and schedule, valid goals, jit/vmap safety, and e
 goal movement against independent references (numpy loops, scipy's assignment)."""
 
 import dataclasses
-import os
 import types
 
 import jax
@@ -19,8 +18,6 @@ from outpace_jax.config import ENV_CONSTANTS, resolve
 from outpace_jax.curricula import currot, hgg, uniform
 from outpace_jax.trainer import Program, Runner, schedule
 from tests.test_trainer import TINY
-
-DATA = os.path.join(os.path.dirname(__file__), "data")
 
 
 def _outpace_propose_before(prog, state):
@@ -54,29 +51,30 @@ def _outpace_propose_before(prog, state):
 @pytest.mark.slow
 def test_outpace_goals_unchanged():
     """The default curriculum gives the goals of the code before the protocol: at every
-    proposal the same goals and cost as the old `Program.propose` on the same state, and after
-    each of rounds 0–2 the goals recorded by the old code (outpace_goals_tiny.npy, TINY, seed
-    0; recorded on x86-64 CPU, jax 0.10)."""
+    proposal of rounds 0–2 (TINY, seed 0) the same goals and cost, bit for bit, as the old
+    `Program.propose` on the same state. (Goals recorded on one CPU are no reference for
+    another: a different vector unit changes the rounding of the training before the
+    proposal, and the matching then picks other states.)"""
     runner = Runner(Program(TINY))
     prog = runner.program
     old = jax.jit(lambda s: _outpace_propose_before(prog, s))
-    recorded = np.load(os.path.join(DATA, "outpace_goals_tiny.npy"))
     state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
     np.testing.assert_array_equal(np.asarray(state.goals),
                                   np.asarray(Program(TINY).init(jax.random.PRNGKey(0),
                                                                 prog.default_hparams()).goals))
+    proposals = 0
     for r in range(3):
         plan = schedule(TINY, r)
         want = None
         if plan.propose:
             want = jax.device_get(old(jax.device_put(jax.device_get(state))))
         state, m = runner.train_round(state, plan)
-        goals = np.asarray(state.goals)
         if want is not None:
-            np.testing.assert_array_equal(goals, want[0].goals)
+            proposals += 1
+            np.testing.assert_array_equal(np.asarray(state.goals), want[0].goals)
             np.testing.assert_array_equal(np.asarray(m["curriculum/cost"]),
                                           want[1]["curriculum/cost"])
-        np.testing.assert_allclose(goals, recorded[r], rtol=1e-5, atol=1e-5, err_msg=f"round {r}")
+    assert proposals >= 2
     assert int(state.pool.valid.sum()) > 0 and plan.propose
 
 
