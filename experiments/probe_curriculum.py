@@ -7,6 +7,15 @@ the proposal recomputed from the same state (same p_CNML draw) without and with
 `cost_v_cap`, so that a curriculum that stalls next to the final goal can be told apart:
 no candidate there (the pool has not got there), or candidates there that the cost ranks below
 others (p_CNML saturated, the temporal-distance term deciding).
+
+On a maze, `--path` prints the same by position along the corridor from the start to the final
+goal (a stall far from the final goal, e.g. at a corner of the Spiral, shows there and not in
+the distance bands): candidates, p_CNML and the main buffer's achieved goals per 4 units of
+path, p_CNML and the temporal distance from the start on the corridor's centre line, and the
+goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` first
+retrains meta-NML from a fresh initialisation at that width on the state's own data (as many
+epochs as the run had made, or `--cnml-epochs`), to tell a trait of the classifier's size from
+one of the data.
 """
 
 from __future__ import annotations
@@ -18,12 +27,102 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx.maze_layout import MazeLayout
 from experiments.sweep import init_members
-from outpace_jax import checkpoint, curriculum
+from outpace_jax import checkpoint, cnml, curriculum, potential
 from outpace_jax import sweep as sw
 from outpace_jax.trainer import Program, TrainState
 
 BANDS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, np.inf)
+PATH_BIN = 4.0  # one maze cell
+
+
+def corridor(layout: MazeLayout, goal: np.ndarray) -> np.ndarray:
+    """The corridor's centre line from the start to `goal` [2]: the start, the centres of the
+    cells of the shortest cell path between them (breadth-first over free cells), and `goal`
+    → [P, 2]."""
+    start, end = layout.start_cell, tuple(int(v) for v in layout.world_to_cell(goal))
+    prev, todo = {start: None}, [start]
+    for cell in todo:  # each free cell enters once, so this ends
+        if cell == end:
+            break
+        i, j = cell
+        for nb in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+            if nb not in prev and not layout.is_wall_cell(*nb):
+                prev[nb] = cell
+                todo.append(nb)
+    if end not in prev:
+        raise SystemExit(f"no free path from the start to the final goal {goal.tolist()}")
+    cells = [end]
+    while prev[cells[-1]] is not None:
+        cells.append(prev[cells[-1]])
+    pts = [layout.cell_centre(*c) for c in reversed(cells)]
+    return np.asarray(pts[:-1] + [tuple(goal)], np.float64)
+
+
+def path_position(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Arc length along the polyline line [P, 2] of the nearest point to each xy [N, 2] → [N]."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    best, pos, start = np.full(len(xy), np.inf), np.zeros(len(xy)), 0.0
+    for a, b in zip(line[:-1], line[1:], strict=True):
+        length = np.linalg.norm(b - a)
+        t = np.clip((xy - a) @ (b - a) / length**2, 0.0, 1.0)
+        d = np.linalg.norm(xy - (a + t[:, None] * (b - a)), axis=1)
+        near = d < best
+        best[near], pos[near] = d[near], start + t[near] * length
+        start += length
+    return pos
+
+
+def retrain_cnml(program: Program, st: TrainState, hidden: tuple[int, ...], epochs: int
+                 ) -> tuple[Program, TrainState]:
+    """A program with meta-NML of width `hidden` and st with that classifier freshly initialised
+    and meta-trained `epochs` epochs on st's data (G+ and the main buffer)."""
+    prog = Program(dataclasses.replace(program.config, cnml_hidden=hidden))
+    fresh = cnml.init(jax.random.PRNGKey(0), prog.cnml_config, prog.G)
+    st = st.replace(cnml=fresh.replace(meta_lr=st.cnml.meta_lr), rng=jax.random.PRNGKey(1))
+    epoch = jax.jit(lambda s: prog.cnml_train(s, 1))
+    for _ in range(epochs):
+        st, m = epoch(st)
+    print(f"meta-NML {hidden} retrained {epochs} epochs: meta loss "
+          f"{float(m['cnml/meta_loss']):.4f}")
+    return prog, st
+
+
+def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray,
+               key: jax.Array, reproposed: dict[str, np.ndarray]) -> None:
+    """The curriculum by position along the corridor to the final goal (see the module doc)."""
+    layout = getattr(program.env, "layout", None)
+    if layout is None:
+        raise SystemExit(f"--path needs a maze env; {program.config.env} has no layout")
+    line = corridor(layout, np.asarray(program.env.final_goal, np.float64))
+    total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+    at = path_position(line, cand)
+    size = int(st.main.size)
+    buf = path_position(line, np.asarray(st.main.ag)[:size])
+    print(f"path from the start to the final goal: {total:.0f} units")
+    print("| path position | candidates | mean p | max p | main-buffer achieved goals |\n"
+          "|---|---|---|---|---|")
+    for lo in np.arange(0.0, total, PATH_BIN):
+        m = (at >= lo) & (at < lo + PATH_BIN)
+        n_buf = int(np.sum((buf >= lo) & (buf < lo + PATH_BIN)))
+        if m.any() or n_buf:
+            row = f"{m.sum()} | {p[m].mean():.3f} | {p[m].max():.3f}" if m.any() else "0 | | "
+            print(f"| {lo:.0f}–{lo + PATH_BIN:.0f} | {row} | {n_buf} |")
+    s = np.arange(0.0, total + 1e-9, PATH_BIN / 2)
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    pts = np.stack([np.interp(s, cum, line[:, 0]), np.interp(s, cum, line[:, 1])], axis=1)
+    pts = jnp.asarray(pts, jnp.float32)
+    p_line = np.asarray(program.p_cnml(st, pts, key))
+    # the official cost's temporal distance from the start, −f(ag₀ = start, s), unscaled
+    start = program.scale_goal(jnp.broadcast_to(pts[0], pts.shape))
+    v_line = -np.asarray(potential.value(st.potential, start, program.scale_goal(pts)))
+    print("on the centre line (position: p, −f(start, s)): "
+          + " ".join(f"{a:.0f}: {q:.2f}, {v:.2f}"
+                     for a, q, v in zip(s, p_line, v_line, strict=True)))
+    for name, goals in {"state": st.goals, **reproposed}.items():
+        print(f"goals' path positions, {name}:",
+              " ".join(f"{a:.1f}" for a in np.sort(path_position(line, goals))))
 
 
 def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
@@ -42,11 +141,12 @@ def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
 
 
 def proposals(program: Program, st: TrainState) -> dict[str, np.ndarray]:
-    """The goals [K, G] the curriculum proposes from st, without and with the cap (the same
-    state, hence the same p_CNML draw)."""
+    """The goals [K, G] the curriculum proposes from st without and with the cap, and by the
+    temporal-distance term alone (the same state, hence the same p_CNML draw)."""
     out = {}
-    for name, cap in (("no cap", False), ("cap", True)):
-        prog = Program(dataclasses.replace(program.config, cost_v_cap=cap))
+    for name, change in (("no cap", {"cost_v_cap": False}), ("cap", {"cost_v_cap": True}),
+                         ("f term only", {"cost": "only_f"})):
+        prog = Program(dataclasses.replace(program.config, **change))
         out[name] = np.asarray(prog.propose(st)[0].goals)
     return out
 
@@ -56,8 +156,19 @@ def main() -> None:
     ap.add_argument("run_dir")
     ap.add_argument("--member", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0, help="key of the p_CNML draw on the pool")
+    ap.add_argument("--path", action="store_true",
+                    help="also by position along the maze corridor to the final goal")
+    ap.add_argument("--cnml-hidden", type=int, nargs="+", default=None,
+                    help="retrain meta-NML from scratch at this width first")
+    ap.add_argument("--cnml-epochs", type=int, default=None,
+                    help="epochs of that retraining (default: as many as the run had made)")
     args = ap.parse_args()
+    if args.cnml_epochs is not None and args.cnml_epochs < 1:
+        raise SystemExit(f"--cnml-epochs {args.cnml_epochs}: must be ≥ 1")
     program, st = restore_member(args.run_dir, args.member)
+    if args.cnml_hidden:
+        epochs = args.cnml_epochs or max(int(st.cnml_epochs), 1)
+        program, st = retrain_cnml(program, st, tuple(args.cnml_hidden), epochs)
     final = np.asarray(program.env.final_goal)
     dist = lambda x: np.linalg.norm(np.asarray(x) - final, axis=-1)  # noqa: E731
     cand = np.asarray(curriculum.candidate_states(st.pool, program.candidate_stride))
@@ -76,9 +187,12 @@ def main() -> None:
             print(f"| [{lo}, {hi}) | {m.sum()} | {p[m].mean():.3f} | {p[m].max():.3f} |")
     print(f"proposed goals (state): distance mean {dist(st.goals).mean():.2f}, "
           f"min {dist(st.goals).min():.2f}")
-    for name, goals in proposals(program, st).items():
+    reproposed = proposals(program, st)
+    for name, goals in reproposed.items():
         print(f"re-proposed, {name}: distance mean {dist(goals).mean():.2f}, "
               f"min {dist(goals).min():.2f}, max {dist(goals).max():.2f}")
+    if args.path:
+        print_path(program, st, cand, p, jax.random.fold_in(key, 1), reproposed)
 
 
 if __name__ == "__main__":

@@ -194,6 +194,27 @@ def test_layout_start_and_goal(name, ro):
     np.testing.assert_array_equal(env.goal_high, np.asarray(_FREE[name][0][2:], np.float32))
 
 
+@pytest.mark.parametrize("name", NAMES)
+def test_probe_corridor_follows_the_waypoints(name):
+    """The curriculum probe's corridor (a breadth-first cell path) turns exactly at the
+    hand-written waypoints, and path positions equal arc lengths summed by hand."""
+    from experiments.probe_curriculum import corridor, path_position
+
+    facts = MAZES[name]
+    line = corridor(MazeLayout.parse(facts.layout), np.asarray(facts.final_goal, np.float64))
+    d = np.diff(line, axis=0)
+    turn = np.abs(d[1:, 0] * d[:-1, 1] - d[1:, 1] * d[:-1, 0]) > 0  # cross product ≠ 0
+    corners = [tuple(p) for p in line[1:-1][turn]] + [tuple(line[-1])]
+    assert corners == [tuple(map(float, w)) for w in _WAYPOINTS[name]]
+    wps = np.asarray([(0, 0)] + _WAYPOINTS[name], np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(wps, axis=0)).sum(axis=1))])
+    mid = (wps[:-1] + wps[1:]) / 2
+    # a point 0.7 off each leg's midpoint, sideways: it projects onto the midpoint
+    side = np.stack([-np.sign(np.diff(wps, axis=0)[:, 1]), np.sign(np.diff(wps, axis=0)[:, 0])], 1)
+    got = path_position(line, np.concatenate([wps, mid + 0.7 * side]))
+    np.testing.assert_allclose(got, np.concatenate([arc, (arc[:-1] + arc[1:]) / 2]), atol=1e-12)
+
+
 def _geom_blocked(model: mujoco.MjModel, pts: np.ndarray) -> np.ndarray:
     """pts [P, 2] → bool [P]: inside some wall geom (plane half-space or box) of the model."""
     data = mujoco.MjData(model)
