@@ -67,6 +67,7 @@ def check() -> None:
 def test_member_and_sharding_bit_for_bit():
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "XLA_FLAGS": FLAGS, "PYTHONPATH": root}
+    env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)  # the compiler settings users get (conftest)
     proc = subprocess.run([sys.executable, os.path.abspath(__file__)], env=env, cwd=root,
                           capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
