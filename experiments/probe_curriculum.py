@@ -96,7 +96,8 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
     if layout is None:
         raise SystemExit(f"--path needs a maze env; {program.config.env} has no layout")
     line = corridor(layout, np.asarray(program.env.final_goal, np.float64))
-    total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    total = float(cum[-1])
     at = path_position(line, cand)
     size = int(st.main.size)
     buf = path_position(line, np.asarray(st.main.ag)[:size])
@@ -110,7 +111,6 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
             row = f"{m.sum()} | {p[m].mean():.3f} | {p[m].max():.3f}" if m.any() else "0 | | "
             print(f"| {lo:.0f}–{lo + PATH_BIN:.0f} | {row} | {n_buf} |")
     s = np.arange(0.0, total + 1e-9, PATH_BIN / 2)
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
     pts = np.stack([np.interp(s, cum, line[:, 0]), np.interp(s, cum, line[:, 1])], axis=1)
     pts = jnp.asarray(pts, jnp.float32)
     p_line = np.asarray(program.p_cnml(st, pts, key))

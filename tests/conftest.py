@@ -33,8 +33,10 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", False)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+# again here in case jax was imported first; the truthy spellings of jax's own env parsing
 jax.config.update("jax_disable_most_optimizations",
-                  os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] not in ("", "0", "false", "False"))
+                  os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"].lower()
+                  in ("1", "y", "yes", "t", "true", "on"))
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
