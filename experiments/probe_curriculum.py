@@ -15,13 +15,17 @@ path, p_CNML and the temporal distance from the start on the corridor's centre l
 goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` first
 retrains meta-NML from a fresh initialisation at that width on the state's own data (as many
 epochs as the run had made, or `--cnml-epochs`), to tell a trait of the classifier's size from
-one of the data.
+one of the data. `--history 25000` prints, per window of that many env steps, where the
+round's curriculum goals stood along the corridor (from the member's metrics.jsonl), so that
+a curriculum that advances and falls back shows as such.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -74,17 +78,18 @@ def path_position(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return pos
 
 
-def retrain_cnml(program: Program, st: TrainState, hidden: tuple[int, ...], epochs: int
+def retrain_cnml(program: Program, st: TrainState, epochs: int, **change
                  ) -> tuple[Program, TrainState]:
-    """A program with meta-NML of width `hidden` and st with that classifier freshly initialised
-    and meta-trained `epochs` epochs on st's data (G+ and the main buffer)."""
-    prog = Program(dataclasses.replace(program.config, cnml_hidden=hidden))
+    """A program whose config takes `change` (meta-NML fields, e.g. cnml_hidden) and st with that
+    classifier freshly initialised and meta-trained `epochs` epochs on st's data (G+ and the
+    main buffer)."""
+    prog = Program(dataclasses.replace(program.config, **change))
     fresh = cnml.init(jax.random.PRNGKey(0), prog.cnml_config, prog.G)
     st = st.replace(cnml=fresh.replace(meta_lr=st.cnml.meta_lr), rng=jax.random.PRNGKey(1))
     epoch = jax.jit(lambda s: prog.cnml_train(s, 1))
     for _ in range(epochs):
         st, m = epoch(st)
-    print(f"meta-NML {hidden} retrained {epochs} epochs: meta loss "
+    print(f"meta-NML {change} retrained {epochs} epochs: meta loss "
           f"{float(m['cnml/meta_loss']):.4f}")
     return prog, st
 
@@ -125,6 +130,51 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
               " ".join(f"{a:.1f}" for a in np.sort(path_position(line, goals))))
 
 
+def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dict]:
+    """Per window of `window` env steps of a member's log records (those with `goals` [K, 2]
+    and those with `eval/success_rate`): the rounds' count, the median and the max over the
+    window of each round's median goal path position on `line`, the farthest goal and the best
+    eval success (nan where the window has no evaluation)."""
+    bins: dict[int, list[np.ndarray]] = {}
+    best: dict[int, float] = {}
+    for rec in records:
+        w = int(rec["env_steps"]) // window
+        if "goals" in rec:
+            bins.setdefault(w, []).append(path_position(line, np.asarray(rec["goals"])))
+        if "eval/success_rate" in rec:
+            best[w] = max(best.get(w, 0.0), float(rec["eval/success_rate"]))
+    rows = []
+    for w in sorted(bins):
+        pos = np.stack(bins[w])  # [rounds, K]
+        med = np.median(pos, axis=1)
+        rows.append({"from": w * window, "to": (w + 1) * window, "rounds": len(pos),
+                     "median": float(np.median(med)), "max": float(med.max()),
+                     "farthest": float(pos.max()), "eval": best.get(w, float("nan"))})
+    return rows
+
+
+def print_history(program: Program, run_dir: str, member: int, window: int) -> None:
+    """The curriculum goals' path positions per `window` env steps, from the member's log."""
+    layout = getattr(program.env, "layout", None)
+    if layout is None:
+        raise SystemExit(f"--history needs a maze env; {program.config.env} has no layout")
+    line = corridor(layout, np.asarray(program.env.final_goal, np.float64))
+    logs = sorted(d for d in os.listdir(run_dir)
+                  if os.path.isfile(os.path.join(run_dir, d, "metrics.jsonl")))
+    if not 0 <= member < len(logs):
+        raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
+    with open(os.path.join(run_dir, logs[member], "metrics.jsonl")) as f:
+        rows = goal_history(line, [json.loads(r) for r in f], window)
+    total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+    print(f"curriculum goals' path positions (of {total:.0f}) per window: the rounds' median "
+          "goal (its median and max over the window), the farthest goal, best eval success")
+    print("| env steps | rounds | median goal: median | median goal: max | farthest goal |"
+          " best eval success |\n|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['from']:,}–{r['to']:,} | {r['rounds']} | {r['median']:.1f} | "
+              f"{r['max']:.1f} | {r['farthest']:.1f} | {r['eval']:.1f} |")
+
+
 def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
     """The member's TrainState from the sweep's latest checkpoint (seeds of one setting)."""
     meta = checkpoint.latest_meta(run_dir)
@@ -160,15 +210,23 @@ def main() -> None:
                     help="also by position along the maze corridor to the final goal")
     ap.add_argument("--cnml-hidden", type=int, nargs="+", default=None,
                     help="retrain meta-NML from scratch at this width first")
+    ap.add_argument("--cnml-outer-points", type=int, default=None,
+                    help="retrain meta-NML from scratch with this outer set per class first")
     ap.add_argument("--cnml-epochs", type=int, default=None,
                     help="epochs of that retraining (default: as many as the run had made)")
+    ap.add_argument("--history", type=int, default=None, metavar="ENV_STEPS",
+                    help="also the goals' path positions per window of this many env steps")
     args = ap.parse_args()
+    if args.history is not None and args.history < 1:
+        raise SystemExit(f"--history {args.history}: must be ≥ 1")
     if args.cnml_epochs is not None and args.cnml_epochs < 1:
         raise SystemExit(f"--cnml-epochs {args.cnml_epochs}: must be ≥ 1")
     program, st = restore_member(args.run_dir, args.member)
-    if args.cnml_hidden:
+    change = {k: v for k, v in (("cnml_hidden", args.cnml_hidden and tuple(args.cnml_hidden)),
+                                ("cnml_outer_points", args.cnml_outer_points)) if v}
+    if change:
         epochs = args.cnml_epochs or max(int(st.cnml_epochs), 1)
-        program, st = retrain_cnml(program, st, tuple(args.cnml_hidden), epochs)
+        program, st = retrain_cnml(program, st, epochs, **change)
     final = np.asarray(program.env.final_goal)
     dist = lambda x: np.linalg.norm(np.asarray(x) - final, axis=-1)  # noqa: E731
     cand = np.asarray(curriculum.candidate_states(st.pool, program.candidate_stride))
@@ -193,6 +251,8 @@ def main() -> None:
               f"min {dist(goals).min():.2f}, max {dist(goals).max():.2f}")
     if args.path:
         print_path(program, st, cand, p, jax.random.fold_in(key, 1), reproposed)
+    if args.history:
+        print_history(program, args.run_dir, args.member, args.history)
 
 
 if __name__ == "__main__":

@@ -668,3 +668,30 @@ def test_euler_matches_reference_physics_outcomes(name, ro):
     # 2 / 4 solver iterations: ratio ≤ 2.3, |Δxy| ≤ 0.09): the guard on cutting iterations.
     assert vel["fast"] <= 3.0 * vel["ref"], vel
     assert d[9].mean() <= 0.15, d[9].mean()
+
+
+def test_probe_goal_history_by_window():
+    """The probe's per-window history of the curriculum goals' path positions: rounds with
+    goals at hand-written U-maze waypoints, arc lengths summed by hand."""
+    from experiments.probe_curriculum import corridor, goal_history
+
+    facts = MAZES["PointUMaze"]
+    line = corridor(MazeLayout.parse(facts.layout), np.asarray(facts.final_goal, np.float64))
+    wps = np.asarray([(0, 0)] + _WAYPOINTS["PointUMaze"], np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(wps, axis=0)).sum(axis=1))])
+    at = lambda *i: wps[list(i)].tolist()  # noqa: E731
+    records = [
+        {"env_steps": 100, "goals": at(1, 1, 1)},
+        {"env_steps": 200, "goals": at(0, 2, 2), "eval/success_rate": 0.3},
+        {"env_steps": 300, "goals": at(0, 0, 1)},
+        {"env_steps": 1000, "goals": at(0, 3, 3)},  # the next window of 1,000 steps
+        {"env_steps": 1500, "eval/success_rate": 1.0},
+        {"env_steps": 1600, "eval/success_rate": 0.5},
+    ]
+    rows = goal_history(line, records, 1000)
+    assert [(r["from"], r["to"], r["rounds"]) for r in rows] == [(0, 1000, 3), (1000, 2000, 1)]
+    # round medians: arc[1], arc[2], arc[0] in the first window; arc[3] in the second
+    assert rows[0]["median"] == pytest.approx(arc[1]) and rows[0]["max"] == pytest.approx(arc[2])
+    assert rows[0]["farthest"] == pytest.approx(arc[2]) and rows[0]["eval"] == 0.3
+    assert rows[1]["median"] == rows[1]["max"] == rows[1]["farthest"] == pytest.approx(arc[3])
+    assert rows[1]["eval"] == 1.0
