@@ -12,12 +12,13 @@ On a maze, `--path` prints the same by position along the corridor from the star
 goal (a stall far from the final goal, e.g. at a corner of the Spiral, shows there and not in
 the distance bands): candidates, p_CNML and the main buffer's achieved goals per 4 units of
 path, p_CNML and the temporal distance from the start on the corridor's centre line, and the
-goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` first
-retrains meta-NML from a fresh initialisation at that width on the state's own data (as many
-epochs as the run had made, or `--cnml-epochs`), to tell a trait of the classifier's size from
-one of the data. `--history 25000` prints, per window of that many env steps, where the
-round's curriculum goals stood along the corridor (from the member's metrics.jsonl), so that
-a curriculum that advances and falls back shows as such.
+goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` (or
+`--cnml-outer-points 1023`) first retrains meta-NML from a fresh initialisation at that width
+(outer set) on the state's own data (as many epochs as the run had made, or `--cnml-epochs`),
+to tell a trait of the classifier's settings from one of the data. `--history 25000` prints,
+per window of that many env steps, where the rounds' curriculum goals stood along the corridor
+(from the member's metrics.jsonl), so that a curriculum that advances and falls back shows as
+such.
 """
 
 from __future__ import annotations
@@ -223,7 +224,8 @@ def main() -> None:
         raise SystemExit(f"--cnml-epochs {args.cnml_epochs}: must be ≥ 1")
     program, st = restore_member(args.run_dir, args.member)
     change = {k: v for k, v in (("cnml_hidden", args.cnml_hidden and tuple(args.cnml_hidden)),
-                                ("cnml_outer_points", args.cnml_outer_points)) if v}
+                                ("cnml_outer_points", args.cnml_outer_points))
+              if v is not None}
     if change:
         epochs = args.cnml_epochs or max(int(st.cnml_epochs), 1)
         program, st = retrain_cnml(program, st, epochs, **change)
