@@ -95,13 +95,19 @@ def retrain_cnml(program: Program, st: TrainState, epochs: int, **change
     return prog, st
 
 
+def maze_corridor(program: Program, option: str) -> np.ndarray:
+    """The corridor from the start to the final goal of the program's maze; `option` names the
+    flag in the error for an env without a layout."""
+    layout = getattr(program.env, "layout", None)
+    if layout is None:
+        raise SystemExit(f"{option} needs a maze env; {program.config.env} has no layout")
+    return corridor(layout, np.asarray(program.env.final_goal, np.float64))
+
+
 def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray,
                key: jax.Array, reproposed: dict[str, np.ndarray]) -> None:
     """The curriculum by position along the corridor to the final goal (see the module doc)."""
-    layout = getattr(program.env, "layout", None)
-    if layout is None:
-        raise SystemExit(f"--path needs a maze env; {program.config.env} has no layout")
-    line = corridor(layout, np.asarray(program.env.final_goal, np.float64))
+    line = maze_corridor(program, "--path")
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
     total = float(cum[-1])
     at = path_position(line, cand)
@@ -156,10 +162,7 @@ def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dic
 
 def print_history(program: Program, run_dir: str, member: int, window: int) -> None:
     """The curriculum goals' path positions per `window` env steps, from the member's log."""
-    layout = getattr(program.env, "layout", None)
-    if layout is None:
-        raise SystemExit(f"--history needs a maze env; {program.config.env} has no layout")
-    line = corridor(layout, np.asarray(program.env.final_goal, np.float64))
+    line = maze_corridor(program, "--history")
     logs = sorted(d for d in os.listdir(run_dir)
                   if os.path.isfile(os.path.join(run_dir, d, "metrics.jsonl")))
     if not 0 <= member < len(logs):
