@@ -15,10 +15,10 @@ path, p_CNML and the temporal distance from the start on the corridor's centre l
 goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` (or
 `--cnml-outer-points 1023`) first retrains meta-NML from a fresh initialisation at that width
 (outer set) on the state's own data (as many epochs as the run had made, or `--cnml-epochs`),
-to tell a trait of the classifier's settings from one of the data. `--history 25000` prints,
-per window of that many env steps, where the rounds' curriculum goals stood along the corridor
-(from the member's metrics.jsonl), so that a curriculum that advances and falls back shows as
-such.
+to tell a trait of the classifier's settings from one of the data. `--history 25000` prints
+only, per window of that many env steps, where the rounds' curriculum goals stood along the
+corridor, so that a curriculum that advances and falls back shows as such; it reads the
+member's metrics.jsonl and config.json alone (no checkpoint needed, so also a running sweep).
 """
 
 from __future__ import annotations
@@ -32,11 +32,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import envs_mjx
 from envs_mjx.maze_layout import MazeLayout
+from experiments.plot import load_records
+from experiments.report import member_dirs
 from experiments.sweep import init_members
 from outpace_jax import checkpoint, cnml, curriculum, potential
 from outpace_jax import sweep as sw
-from outpace_jax.trainer import Program, TrainState
+from outpace_jax.trainer import Program, TrainState, make_env
 
 BANDS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, np.inf)
 PATH_BIN = 4.0  # one maze cell
@@ -95,19 +98,19 @@ def retrain_cnml(program: Program, st: TrainState, epochs: int, **change
     return prog, st
 
 
-def maze_corridor(program: Program, option: str) -> np.ndarray:
-    """The corridor from the start to the final goal of the program's maze; `option` names the
-    flag in the error for an env without a layout."""
-    layout = getattr(program.env, "layout", None)
+def maze_corridor(env: envs_mjx.GoalEnv, name: str, option: str) -> np.ndarray:
+    """The corridor from the start to the final goal of the env's maze; `name` (the env's) and
+    `option` (the flag) go into the error for an env without a layout."""
+    layout = getattr(env, "layout", None)
     if layout is None:
-        raise SystemExit(f"{option} needs a maze env; {program.config.env} has no layout")
-    return corridor(layout, np.asarray(program.env.final_goal, np.float64))
+        raise SystemExit(f"{option} needs a maze env; {name} has no layout")
+    return corridor(layout, np.asarray(env.final_goal, np.float64))
 
 
 def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray,
                key: jax.Array, reproposed: dict[str, np.ndarray]) -> None:
     """The curriculum by position along the corridor to the final goal (see the module doc)."""
-    line = maze_corridor(program, "--path")
+    line = maze_corridor(program.env, program.config.env, "--path")
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
     total = float(cum[-1])
     at = path_position(line, cand)
@@ -160,15 +163,19 @@ def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dic
     return rows
 
 
-def print_history(program: Program, run_dir: str, member: int, window: int) -> None:
-    """The curriculum goals' path positions per `window` env steps, from the member's log."""
-    line = maze_corridor(program, "--history")
-    logs = sorted(d for d in os.listdir(run_dir)
-                  if os.path.isfile(os.path.join(run_dir, d, "metrics.jsonl")))
+def print_history(run_dir: str, member: int, window: int) -> None:
+    """The curriculum goals' path positions per `window` env steps, from the member's log and
+    config alone."""
+    logs = member_dirs(run_dir)
     if not 0 <= member < len(logs):
         raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
-    with open(os.path.join(run_dir, logs[member], "metrics.jsonl")) as f:
-        rows = goal_history(line, [json.loads(r) for r in f], window)
+    member_dir = os.path.join(run_dir, logs[member])
+    with open(os.path.join(member_dir, "config.json")) as f:
+        saved = json.load(f)
+    saved.pop("hparams", None)  # the sweep's per-member record beside the config's fields
+    config = checkpoint.config_from_dict(saved)
+    line = maze_corridor(make_env(config), config.env, "--history")
+    rows = goal_history(line, load_records(member_dir), window)
     total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
     print(f"curriculum goals' path positions (of {total:.0f}) per window: the rounds' median "
           "goal (its median and max over the window), the farthest goal, best eval success")
@@ -219,12 +226,16 @@ def main() -> None:
     ap.add_argument("--cnml-epochs", type=int, default=None,
                     help="epochs of that retraining (default: as many as the run had made)")
     ap.add_argument("--history", type=int, default=None, metavar="ENV_STEPS",
-                    help="also the goals' path positions per window of this many env steps")
+                    help="only the goals' path positions per window of this many env steps, "
+                    "from the member's log (no checkpoint needed)")
     args = ap.parse_args()
     if args.history is not None and args.history < 1:
         raise SystemExit(f"--history {args.history}: must be ≥ 1")
     if args.cnml_epochs is not None and args.cnml_epochs < 1:
         raise SystemExit(f"--cnml-epochs {args.cnml_epochs}: must be ≥ 1")
+    if args.history:
+        print_history(args.run_dir, args.member, args.history)
+        return
     program, st = restore_member(args.run_dir, args.member)
     change = {k: v for k, v in (("cnml_hidden", args.cnml_hidden and tuple(args.cnml_hidden)),
                                 ("cnml_outer_points", args.cnml_outer_points))
@@ -256,8 +267,6 @@ def main() -> None:
               f"min {dist(goals).min():.2f}, max {dist(goals).max():.2f}")
     if args.path:
         print_path(program, st, cand, p, jax.random.fold_in(key, 1), reproposed)
-    if args.history:
-        print_history(program, args.run_dir, args.member, args.history)
 
 
 if __name__ == "__main__":

@@ -49,10 +49,16 @@ def steps_to(rows: list[dict], level: float = 0.9) -> int | None:
     return None
 
 
+def member_dirs(sweep_dir: str) -> list[str]:
+    """The sweep's member sub-directories that hold a metrics.jsonl, sorted by name (the
+    sweep names them by index first, so this is member order)."""
+    return sorted(d for d in os.listdir(sweep_dir)
+                  if os.path.isfile(os.path.join(sweep_dir, d, "metrics.jsonl")))
+
+
 def write(sweep_dir: str, out: str, label: str) -> list[dict]:
     os.makedirs(out, exist_ok=True)
-    members = sorted(d for d in os.listdir(sweep_dir)
-                     if os.path.isfile(os.path.join(sweep_dir, d, "metrics.jsonl")))
+    members = member_dirs(sweep_dir)
     if not members:
         raise ValueError(f"no member directories with metrics.jsonl under {sweep_dir!r}")
     table = []

@@ -695,3 +695,29 @@ def test_probe_goal_history_by_window():
     assert rows[0]["farthest"] == pytest.approx(arc[2]) and rows[0]["eval"] == 0.3
     assert rows[1]["median"] == rows[1]["max"] == rows[1]["farthest"] == pytest.approx(arc[3])
     assert rows[1]["eval"] == 1.0
+
+
+def test_probe_history_from_the_log_alone(tmp_path, capsys):
+    """`--history` reads a member's config.json and metrics.jsonl only: a sweep directory with
+    no checkpoint prints the window's row (U-maze waypoints, arc lengths summed by hand)."""
+    import dataclasses
+    import json
+
+    from experiments.probe_curriculum import print_history
+    from outpace_jax.config import TrainConfig
+
+    wps = np.asarray([(0, 0)] + _WAYPOINTS["PointUMaze"], np.float64)
+    arc = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(wps, axis=0)).sum(axis=1))])
+    member = tmp_path / "000_default_s0"
+    member.mkdir()
+    config = {**dataclasses.asdict(TrainConfig(env="PointUMaze")), "hparams": {}}
+    (member / "config.json").write_text(json.dumps(config))
+    recs = [{"env_steps": 100, "goals": wps[[2, 2]].tolist()},
+            {"env_steps": 200, "goals": wps[[3, 3]].tolist(), "eval/success_rate": 0.5}]
+    (member / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    print_history(str(tmp_path), 0, 1000)
+    out = capsys.readouterr().out
+    median = np.median([arc[2], arc[3]])
+    assert f"| 0–1,000 | 2 | {median:.1f} | {arc[3]:.1f} | {arc[3]:.1f} | 0.5 |" in out
+    with pytest.raises(SystemExit, match="holds 1 member logs"):
+        print_history(str(tmp_path), 1, 1000)
