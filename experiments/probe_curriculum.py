@@ -15,10 +15,13 @@ path, p_CNML and the temporal distance from the start on the corridor's centre l
 goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` (or
 `--cnml-outer-points 1023`) first retrains meta-NML from a fresh initialisation at that width
 (outer set) on the state's own data (as many epochs as the run had made, or `--cnml-epochs`),
-to tell a trait of the classifier's settings from one of the data. `--history 25000` prints
-only, per window of that many env steps, where the rounds' curriculum goals stood along the
-corridor, so that a curriculum that advances and falls back shows as such; it reads the
-member's metrics.jsonl and config.json alone (no checkpoint needed, so also a running sweep).
+to tell a trait of the classifier's settings from one of the data; `--balanced-negatives 1.0`
+retrains it with its negatives drawn equally often from every visited 1 × 1 cell of the goal
+space instead of uniformly over the main buffer (a pile-up of visits then no longer lowers p).
+`--history 25000` prints only, per window of that many env steps, where the rounds' curriculum
+goals stood along the corridor, so that a curriculum that advances and falls back shows as
+such; it reads the member's metrics.jsonl and config.json alone (no checkpoint needed, so it
+also works on a running sweep).
 """
 
 from __future__ import annotations
@@ -82,20 +85,42 @@ def path_position(line: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return pos
 
 
-def retrain_cnml(program: Program, st: TrainState, epochs: int, **change
-                 ) -> tuple[Program, TrainState]:
-    """A program whose config takes `change` (meta-NML fields, e.g. cnml_hidden) and st with that
-    classifier freshly initialised and meta-trained `epochs` epochs on st's data (G+ and the
+def cell_balanced_logits(ag: np.ndarray, size: int, cell: float) -> np.ndarray:
+    """Log-probabilities [N] over the buffer's N slots that draw each of its first `size`
+    achieved goals ag [N, G] with probability ∝ 1 / (goals in its cell): square cells of side
+    `cell` over the first two coordinates, so that every visited cell is drawn equally often
+    however many goals piled up in it; −inf for the empty slots."""
+    ids = np.floor(np.asarray(ag, np.float64)[:size, :2] / cell).astype(np.int64)
+    _, inv, counts = np.unique(ids, axis=0, return_inverse=True, return_counts=True)
+    weights = np.zeros(len(ag))
+    weights[:size] = 1.0 / counts[inv.ravel()]
+    with np.errstate(divide="ignore"):
+        return np.log(weights / weights.sum())
+
+
+class BalancedNegatives(Program):
+    """A program whose meta-NML negatives are drawn by fixed log-probabilities over the main
+    buffer's slots (`cell_balanced_logits` of one saved state) instead of uniformly."""
+
+    def __init__(self, config, logits: np.ndarray):
+        super().__init__(config)
+        self.neg_logits = jnp.asarray(logits, jnp.float32)
+
+    def cnml_negatives(self, state: TrainState, rng: jax.Array, n: int) -> jax.Array:
+        return state.main.ag[jax.random.categorical(rng, self.neg_logits, shape=(n,))]
+
+
+def retrain_cnml(prog: Program, st: TrainState, epochs: int) -> TrainState:
+    """st with prog's classifier (its config's meta-NML fields, e.g. cnml_hidden, and its
+    negatives) freshly initialised and meta-trained `epochs` epochs on st's data (G+ and the
     main buffer)."""
-    prog = Program(dataclasses.replace(program.config, **change))
     fresh = cnml.init(jax.random.PRNGKey(0), prog.cnml_config, prog.G)
     st = st.replace(cnml=fresh.replace(meta_lr=st.cnml.meta_lr), rng=jax.random.PRNGKey(1))
     epoch = jax.jit(lambda s: prog.cnml_train(s, 1))
     for _ in range(epochs):
         st, m = epoch(st)
-    print(f"meta-NML {change} retrained {epochs} epochs: meta loss "
-          f"{float(m['cnml/meta_loss']):.4f}")
-    return prog, st
+    print(f"meta-NML retrained {epochs} epochs: meta loss {float(m['cnml/meta_loss']):.4f}")
+    return st
 
 
 def maze_corridor(env: envs_mjx.GoalEnv, name: str, option: str) -> np.ndarray:
@@ -223,6 +248,9 @@ def main() -> None:
                     help="retrain meta-NML from scratch at this width first")
     ap.add_argument("--cnml-outer-points", type=int, default=None,
                     help="retrain meta-NML from scratch with this outer set per class first")
+    ap.add_argument("--balanced-negatives", type=float, default=None, metavar="CELL",
+                    help="retrain meta-NML from scratch with negatives drawn ∝ 1 / (visits of "
+                    "their CELL × CELL goal-space cell) first")
     ap.add_argument("--cnml-epochs", type=int, default=None,
                     help="epochs of that retraining (default: as many as the run had made)")
     ap.add_argument("--history", type=int, default=None, metavar="ENV_STEPS",
@@ -231,6 +259,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.history is not None and args.history < 1:
         raise SystemExit(f"--history {args.history}: must be ≥ 1")
+    if args.balanced_negatives is not None and not args.balanced_negatives > 0:
+        raise SystemExit(f"--balanced-negatives {args.balanced_negatives}: must be > 0")
     if args.cnml_epochs is not None and args.cnml_epochs < 1:
         raise SystemExit(f"--cnml-epochs {args.cnml_epochs}: must be ≥ 1")
     if args.history:
@@ -240,9 +270,15 @@ def main() -> None:
     change = {k: v for k, v in (("cnml_hidden", args.cnml_hidden and tuple(args.cnml_hidden)),
                                 ("cnml_outer_points", args.cnml_outer_points))
               if v is not None}
-    if change:
-        epochs = args.cnml_epochs or max(int(st.cnml_epochs), 1)
-        program, st = retrain_cnml(program, st, epochs, **change)
+    if change or args.balanced_negatives:
+        config = dataclasses.replace(program.config, **change)
+        if args.balanced_negatives:
+            logits = cell_balanced_logits(np.asarray(st.main.ag), int(st.main.size),
+                                          args.balanced_negatives)
+            program = BalancedNegatives(config, logits)
+        else:
+            program = Program(config)
+        st = retrain_cnml(program, st, args.cnml_epochs or max(int(st.cnml_epochs), 1))
     final = np.asarray(program.env.final_goal)
     dist = lambda x: np.linalg.norm(np.asarray(x) - final, axis=-1)  # noqa: E731
     cand = np.asarray(curriculum.candidate_states(st.pool, program.candidate_stride))

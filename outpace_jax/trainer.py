@@ -202,9 +202,15 @@ class Program:
         )
 
     # ---- meta-NML helpers ---------------------------------------------------------------------
+    def cnml_negatives(self, state: TrainState, rng: jax.Array, n: int) -> jax.Array:
+        """meta-NML's n negatives [n, G], for training and for the inference context alike:
+        achieved goals uniform over the main buffer (the reference's; a subclass may draw
+        them otherwise, e.g. the curriculum probe's cell-balanced draw)."""
+        return replay.sample_achieved(state.main, rng, n)
+
     def cnml_data(self, state: TrainState, rng: jax.Array) -> cnml.MetaNMLData:
         """Meta-NML data: G+ as positives, achieved goals of the main buffer as negatives."""
-        neg = replay.sample_achieved(state.main, rng, self.config.cnml_outer_points)
+        neg = self.cnml_negatives(state, rng, self.config.cnml_outer_points)
         return cnml.MetaNMLData(pos=state.outcomes, neg=neg)
 
     def cnml_context(self, state: TrainState, rng: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -214,7 +220,7 @@ class Program:
         n = self.config.cnml_context_points
         k_pos, k_neg = jax.random.split(rng)
         pos = state.outcomes[jax.random.randint(k_pos, (n,), 0, state.outcomes.shape[0])]
-        neg = replay.sample_achieved(state.main, k_neg, n)
+        neg = self.cnml_negatives(state, k_neg, n)
         x = jnp.concatenate([pos, neg], axis=0)
         y = jnp.concatenate([jnp.ones((n,), jnp.int32), jnp.zeros((n,), jnp.int32)])
         return x, y

@@ -721,3 +721,16 @@ def test_probe_history_from_the_log_alone(tmp_path, capsys):
     assert f"| 0–1,000 | 2 | {median:.1f} | {arc[3]:.1f} | {arc[3]:.1f} | 0.5 |" in out
     with pytest.raises(SystemExit, match="holds 1 member logs"):
         print_history(str(tmp_path), 1, 1000)
+
+
+def test_probe_cell_balanced_negatives():
+    """The probe's balanced draw: each visited cell equally likely, its goals sharing that
+    share, empty slots never (hand-computed shares; cells of side 2 over x, y only)."""
+    from experiments.probe_curriculum import cell_balanced_logits
+
+    ag = np.array([[0.5, 0.5, 9.0],  # cell (0, 0): one goal
+                   [2.1, 0.2, 0.0], [3.9, 1.9, 5.0], [2.0, 0.0, -1.0],  # cell (1, 0): three
+                   [-0.1, 0.5, 0.0],  # cell (-1, 0): one
+                   [0.5, 0.5, 0.0], [7.0, 7.0, 7.0]])  # slots beyond the size: empty
+    p = np.exp(cell_balanced_logits(ag, 5, 2.0))
+    np.testing.assert_allclose(p, [1 / 3, 1 / 9, 1 / 9, 1 / 9, 1 / 3, 0, 0], rtol=1e-12)
