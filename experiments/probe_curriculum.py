@@ -28,8 +28,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -42,6 +44,7 @@ from experiments.report import member_dirs
 from experiments.sweep import init_members
 from outpace_jax import checkpoint, cnml, curriculum, potential
 from outpace_jax import sweep as sw
+from outpace_jax.config import TrainConfig
 from outpace_jax.trainer import Program, TrainState, make_env
 
 BANDS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 5.0, np.inf)
@@ -226,13 +229,16 @@ def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
     return program, jax.tree.map(lambda x: x[member], state)
 
 
-def proposals(program: Program, st: TrainState) -> dict[str, np.ndarray]:
+def proposals(program: Program, st: TrainState,
+              make: Callable[[TrainConfig], Program] = Program) -> dict[str, np.ndarray]:
     """The goals [K, G] the curriculum proposes from st without and with the cap, and by the
-    temporal-distance term alone (the same state, hence the same p_CNML draw)."""
+    temporal-distance term alone (the same state, hence the same p_CNML draw); `make` builds
+    each variant's program from its config (the probe's own program class, so that its
+    negatives stay what they were)."""
     out = {}
     for name, change in (("no cap", {"cost_v_cap": False}), ("cap", {"cost_v_cap": True}),
                          ("f term only", {"cost": "only_f"})):
-        prog = Program(dataclasses.replace(program.config, **change))
+        prog = make(dataclasses.replace(program.config, **change))
         out[name] = np.asarray(prog.propose(st)[0].goals)
     return out
 
@@ -270,14 +276,13 @@ def main() -> None:
     change = {k: v for k, v in (("cnml_hidden", args.cnml_hidden and tuple(args.cnml_hidden)),
                                 ("cnml_outer_points", args.cnml_outer_points))
               if v is not None}
+    make = Program
+    if args.balanced_negatives:
+        logits = cell_balanced_logits(np.asarray(st.main.ag), int(st.main.size),
+                                      args.balanced_negatives)
+        make = functools.partial(BalancedNegatives, logits=logits)
     if change or args.balanced_negatives:
-        config = dataclasses.replace(program.config, **change)
-        if args.balanced_negatives:
-            logits = cell_balanced_logits(np.asarray(st.main.ag), int(st.main.size),
-                                          args.balanced_negatives)
-            program = BalancedNegatives(config, logits)
-        else:
-            program = Program(config)
+        program = make(dataclasses.replace(program.config, **change))
         st = retrain_cnml(program, st, args.cnml_epochs or max(int(st.cnml_epochs), 1))
     final = np.asarray(program.env.final_goal)
     dist = lambda x: np.linalg.norm(np.asarray(x) - final, axis=-1)  # noqa: E731
@@ -297,7 +302,7 @@ def main() -> None:
             print(f"| [{lo}, {hi}) | {m.sum()} | {p[m].mean():.3f} | {p[m].max():.3f} |")
     print(f"proposed goals (state): distance mean {dist(st.goals).mean():.2f}, "
           f"min {dist(st.goals).min():.2f}")
-    reproposed = proposals(program, st)
+    reproposed = proposals(program, st, make)
     for name, goals in reproposed.items():
         print(f"re-proposed, {name}: distance mean {dist(goals).mean():.2f}, "
               f"min {dist(goals).min():.2f}, max {dist(goals).max():.2f}")

@@ -734,3 +734,30 @@ def test_probe_cell_balanced_negatives():
                    [0.5, 0.5, 0.0], [7.0, 7.0, 7.0]])  # slots beyond the size: empty
     p = np.exp(cell_balanced_logits(ag, 5, 2.0))
     np.testing.assert_allclose(p, [1 / 3, 1 / 9, 1 / 9, 1 / 9, 1 / 3, 0, 0], rtol=1e-12)
+
+
+def test_probe_reproposals_keep_the_program_class():
+    """Each re-proposal is made by the probe's program factory (so a retrained variant's
+    negatives hold there too) with its one config change."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from experiments.probe_curriculum import proposals
+    from outpace_jax.config import TrainConfig
+
+    made = []
+
+    class Stub:
+        def __init__(self, config):
+            self.config = config
+            made.append(config)
+
+        def propose(self, st):
+            return SimpleNamespace(goals=np.full((2, 2), len(made))), {}
+
+    base = Stub(TrainConfig(env="PointUMaze"))
+    out = proposals(base, None, Stub)
+    assert {k: v[0, 0] for k, v in out.items()} == {"no cap": 2, "cap": 3, "f term only": 4}
+    changed = [{f.name for f in dataclasses.fields(c) if getattr(c, f.name)
+                != getattr(base.config, f.name)} for c in made[1:]]
+    assert changed == [set(), {"cost_v_cap"}, {"cost"}]
