@@ -24,6 +24,7 @@ import dataclasses
 import json
 import os
 import time
+from collections.abc import Sequence
 from typing import Literal
 
 import jax
@@ -66,6 +67,43 @@ class Args(TrainArgs):
     sync_timeout_s: int = 1800
     """How long a process waits for the others to finish a round (the slowest one's compile
     included) before the sweep stops with an error."""
+
+
+SWEEP_FILE = "sweep.json"  # the sweep's base config, seeds and grid, read back by --resume
+
+
+def save_sweep(out: str, config: TrainConfig, seeds: int, grid: Sequence[str]) -> str:
+    """Write the sweep's resolved base config, seed count and grid as `<out>/sweep.json`;
+    returns the path."""
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, SWEEP_FILE)
+    with open(path, "w") as f:
+        json.dump({"config": dataclasses.asdict(config), "seeds": seeds, "grid": list(grid)},
+                  f, indent=1)
+    return path
+
+
+def parse(argv: Sequence[str] | None = None) -> Args:
+    """Command line → Args. With `--resume DIR` of a sweep that saved its sweep.json, the flags
+    are parsed a second time with the saved config, seeds and grid as their defaults, so that a
+    resume needs no flag but a new budget; a flag that changes the program is still refused,
+    naming the field, when the checkpoint is restored. A sweep directory without sweep.json
+    takes the flags as given."""
+    args = tyro.cli(Args, args=argv)
+    if args.resume is None:
+        return args
+    path = os.path.join(args.resume, SWEEP_FILE)
+    if not os.path.isfile(path):
+        return args
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+        config = checkpoint.config_from_dict(saved["config"])
+        seeds, grid = int(saved["seeds"]), tuple(str(g) for g in saved["grid"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise checkpoint.CheckpointError(f"sweep file {path!r} cannot be read: {e}") from e
+    defaults = Args(**dataclasses.asdict(config), seeds=seeds, grid=grid, resume=args.resume)
+    return tyro.cli(Args, args=argv, default=defaults)
 
 
 def init_members(program: Program, mems: list[sw.Member], sharding: jax.sharding.Sharding,
@@ -260,7 +298,7 @@ def aggregate(out: str, rows: list[dict]) -> None:
 
 
 def main() -> None:
-    args = tyro.cli(Args)
+    args = parse()
     if args.distributed or any(x is not None for x in (args.coordinator, args.num_processes,
                                                         args.process_id)):
         sw.init_distributed(args.coordinator, args.num_processes, args.process_id,
@@ -275,6 +313,8 @@ def main() -> None:
     out = args.resume or args.out or os.path.join(
         "runs", f"sweep-{base.env}-{time.strftime('%Y%m%d-%H%M%S')}")
     programs, settings = sw.split_grid(sw.parse_grid(list(args.grid)))
+    if lead and args.resume is None:
+        save_sweep(out, base, args.seeds, args.grid)
     if len(programs) > 1:
         say(f"{len(programs)} structural settings ({', '.join(map(str, programs))}): they "
             "change the program's shapes, so they run one after another")
@@ -293,7 +333,8 @@ def main() -> None:
                 "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))
         rows += prog_rows
     if lead:
-        os.makedirs(out, exist_ok=True)
+        # again now that the checkpoints accepted it: a resume's new budget is the next default
+        save_sweep(out, base, args.seeds, args.grid)
         aggregate(out, rows)
         with open(os.path.join(out, "summary.md")) as f:
             print(f.read())

@@ -133,3 +133,26 @@ def _re(s):
     import re
 
     return re.escape(s)
+
+
+def test_sweep_resume_takes_the_saved_flags(tmp_path):
+    """A sweep's --resume takes its saved config, seeds and grid as the flags' defaults; a flag
+    given still wins (the checkpoint's config check judges it later); a sweep directory without
+    sweep.json keeps the flags as given; a corrupt one is an error naming the file."""
+    from experiments import sweep as sweep_cli
+
+    d = str(tmp_path / "sweep")
+    sweep_cli.save_sweep(d, OFFICIAL, 3, ("lr=1e-4,3e-4",))
+    args = sweep_cli.parse(["--resume", d])
+    assert (args.seeds, args.grid, args.resume) == (3, ("lr=1e-4,3e-4",), d)
+    assert train_cli.config_of(args) == OFFICIAL
+    args = sweep_cli.parse(["--resume", d, "--total-env-steps", "80000"])
+    assert train_cli.config_of(args) == dataclasses.replace(OFFICIAL, total_env_steps=80_000)
+    assert args.seeds == 3
+    bare = str(tmp_path / "old")
+    os.makedirs(bare)
+    assert sweep_cli.parse(["--resume", bare]).seeds == sweep_cli.Args().seeds
+    with open(os.path.join(d, sweep_cli.SWEEP_FILE), "w") as f:
+        f.write("{not json")
+    with pytest.raises(checkpoint.CheckpointError, match="sweep.json"):
+        sweep_cli.parse(["--resume", d])
