@@ -6,7 +6,9 @@ Every (seed × hyperparameter setting) is a member of one program: the trainer's
 all visible devices. A grid over structural fields (network sizes, env, num_envs …) runs as a
 sequence of such programs. Writes
 one run directory per member, `summary.csv`/`summary.md` (final success, steps to 0.9,
-wall-clock, failed members) and `curves.png` (mean ± std over seeds per setting).
+wall-clock, failed members), `curves.png` (mean ± std over seeds per setting) and `sweep.json`
+(the flags), from which `--resume DIR [--total-env-steps N]` continues the sweep from its latest
+checkpoint.
 
 Across processes (hosts), the same command on every process plus
 `--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed`, which takes
