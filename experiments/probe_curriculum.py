@@ -105,7 +105,7 @@ class BalancedNegatives(Program):
     """A program whose meta-NML negatives are drawn by fixed log-probabilities over the main
     buffer's slots (`cell_balanced_logits` of one saved state) instead of uniformly."""
 
-    def __init__(self, config, logits: np.ndarray):
+    def __init__(self, config: TrainConfig, logits: np.ndarray):
         super().__init__(config)
         self.neg_logits = jnp.asarray(logits, jnp.float32)
 
@@ -198,7 +198,7 @@ def print_history(run_dir: str, member: int, window: int) -> None:
     if not 0 <= member < len(logs):
         raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
     member_dir = os.path.join(run_dir, logs[member])
-    with open(os.path.join(member_dir, "config.json")) as f:
+    with open(os.path.join(member_dir, checkpoint.CONFIG_FILE)) as f:
         saved = json.load(f)
     saved.pop("hparams", None)  # the sweep's per-member record beside the config's fields
     config = checkpoint.config_from_dict(saved)
