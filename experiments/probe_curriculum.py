@@ -22,6 +22,11 @@ space instead of uniformly over the main buffer (a pile-up of visits then no lon
 goals stood along the corridor, so that a curriculum that advances and falls back shows as
 such; it reads the member's metrics.jsonl and config.json alone (no checkpoint needed, so it
 also works on a running sweep).
+`--rewards` prints instead where SAC's positive rewards come from: on main-buffer rows drawn as
+SAC draws them (HER-relabelled), per goal position along the corridor, f_φ on (s′, g) and on
+(g, g), the positive fraction and how many of those goals lie inside B_f's own goal range, and
+for the positive rows their age against B_f's window; with `--step N` from the checkpoint at N
+env steps (any mode; default the latest), so that a run's checkpoints can be compared.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from envs_mjx.maze_layout import MazeLayout
 from experiments.plot import load_records
 from experiments.report import member_dirs
 from experiments.sweep import init_members
-from outpace_jax import checkpoint, cnml, curriculum, potential
+from outpace_jax import checkpoint, cnml, curriculum, potential, replay
 from outpace_jax import sweep as sw
 from outpace_jax.config import TrainConfig
 from outpace_jax.trainer import Program, TrainState, make_env
@@ -168,6 +173,54 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
               " ".join(f"{a:.1f}" for a in np.sort(path_position(line, goals))))
 
 
+def reward_sources(program: Program, st: TrainState, key: jax.Array, n: int) -> dict:
+    """n main-buffer rows drawn as SAC draws its main part (HER-relabelled) → per row [n]:
+    reward, f(s′, g), f(g, g), age (transitions since the row was stored), relabelled; and
+    [m] goals of m B_f rows drawn the same way (f_φ's own training goals)."""
+    cfg, r = program.config, program.env.success_radius
+    s = replay.sample(st.main, key, n, future_p=cfg.future_p, success_radius=r)
+    b = replay.sample(st.bf, jax.random.fold_in(key, 1), min(n, 50_000), future_p=cfg.future_p,
+                      success_radius=r)
+    goal = program.scale_goal(s.goal)
+    return {
+        "reward": np.asarray(program.rewards(st, s.success, s.next_ag, s.goal)),
+        "f_next": np.asarray(potential.value(st.potential, program.scale_goal(s.next_ag), goal)),
+        "f_goal": np.asarray(potential.value(st.potential, goal, goal)),
+        "age": np.asarray((st.main.ptr - s.index) % st.main.capacity),
+        "relabelled": np.asarray(s.relabelled),
+        "goal": np.asarray(s.goal), "bf_goal": np.asarray(b.goal),
+    }
+
+
+def print_rewards(program: Program, st: TrainState, key: jax.Array, n: int = 200_000) -> None:
+    """Where SAC's positive rewards come from, by goal position along the corridor."""
+    line = maze_corridor(program.env, program.config.env, "--rewards")
+    src = reward_sources(program, st, key, n)
+    at, bf_at = path_position(line, src["goal"]), path_position(line, src["bf_goal"])
+    lo_bf, hi_bf = np.quantile(bf_at, [0.01, 0.99])
+    pos = src["reward"] > 0
+    print(f"f_φ's reward reference (stat_max) {float(st.potential.stat_max):.2f}, std "
+          f"{float(st.potential.stat_std):.2f}; B_f holds the last {int(st.bf.size):,} "
+          f"transitions, its goals at path positions {lo_bf:.1f}–{hi_bf:.1f} (1–99%)")
+    print(f"{n:,} main-buffer rows: {pos.mean():.2%} positive (relabelled "
+          f"{pos[src['relabelled']].mean():.2%}, stored {pos[~src['relabelled']].mean():.2%}), "
+          f"reward max {src['reward'].max():.2f}")
+    print("| goal path position | rows | mean f(s′, g) | mean f(g, g) | positive | goals inside "
+          "B_f's range |\n|---|---|---|---|---|---|")
+    for lo in np.arange(0.0, float(at.max()) + PATH_BIN, PATH_BIN):
+        m = (at >= lo) & (at < lo + PATH_BIN)
+        if m.any():
+            inside = np.mean((at[m] >= lo_bf) & (at[m] <= hi_bf))
+            print(f"| {lo:.0f}–{lo + PATH_BIN:.0f} | {m.sum()} | {src['f_next'][m].mean():.2f} | "
+                  f"{src['f_goal'][m].mean():.2f} | {pos[m].mean():.2%} | {inside:.0%} |")
+    if pos.any():
+        def q(x, fmt):  # min / median / max
+            return " / ".join(format(v, fmt) for v in np.quantile(x, [0.0, 0.5, 1.0]))
+
+        print(f"positive rows (min / median / max): age {q(src['age'][pos], ',.0f')} "
+              f"transitions; f(s′, g) − f(g, g) {q((src['f_next'] - src['f_goal'])[pos], '.2f')}")
+
+
 def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dict]:
     """Per window of `window` env steps of a member's log records (those with `goals` [K, 2]
     and those with `eval/success_rate`): the rounds' count, the median and the max over the
@@ -214,8 +267,10 @@ def print_history(run_dir: str, member: int, window: int) -> None:
               f"{r['max']:.1f} | {r['farthest']:.1f} | {r['eval']:.1f} |")
 
 
-def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
-    """The member's TrainState from the sweep's latest checkpoint (seeds of one setting)."""
+def restore_member(run_dir: str, member: int,
+                   step: int | None = None) -> tuple[Program, TrainState]:
+    """The member's TrainState from the sweep's checkpoint at `step` env steps (None: the
+    latest; seeds of one setting)."""
     meta = checkpoint.latest_meta(run_dir)
     if meta is None:
         raise SystemExit(f"no checkpoint under {run_dir!r}")
@@ -225,7 +280,7 @@ def restore_member(run_dir: str, member: int) -> tuple[Program, TrainState]:
     if not 0 <= member < len(mems):
         raise SystemExit(f"--member {member}: the sweep has members 0..{len(mems) - 1}")
     _, state = init_members(program, mems, sw.member_sharding(len(mems)))
-    state, _ = checkpoint.restore(run_dir, state)
+    state, _ = checkpoint.restore(run_dir, state, step=step)
     return program, jax.tree.map(lambda x: x[member], state)
 
 
@@ -262,6 +317,10 @@ def main() -> None:
     ap.add_argument("--history", type=int, default=None, metavar="ENV_STEPS",
                     help="only the goals' path positions per window of this many env steps, "
                     "from the member's log (no checkpoint needed)")
+    ap.add_argument("--rewards", action="store_true",
+                    help="only where SAC's positive rewards come from (see the module doc)")
+    ap.add_argument("--step", type=int, default=None,
+                    help="the checkpoint at this many env steps (default: the latest)")
     args = ap.parse_args()
     if args.history is not None and args.history < 1:
         raise SystemExit(f"--history {args.history}: must be ≥ 1")
@@ -272,7 +331,13 @@ def main() -> None:
     if args.history:
         print_history(args.run_dir, args.member, args.history)
         return
-    program, st = restore_member(args.run_dir, args.member)
+    try:
+        program, st = restore_member(args.run_dir, args.member, args.step)
+    except checkpoint.CheckpointError as e:
+        raise SystemExit(str(e)) from e
+    if args.rewards:
+        print_rewards(program, st, jax.random.PRNGKey(args.seed))
+        return
     change = {k: v for k, v in (("cnml_hidden", args.cnml_hidden and tuple(args.cnml_hidden)),
                                 ("cnml_outer_points", args.cnml_outer_points))
               if v is not None}

@@ -26,7 +26,8 @@ import orbax.checkpoint as ocp
 from outpace_jax.config import TrainConfig, resolve
 
 __all__ = ["CheckpointError", "SAFE_OVERRIDES", "check_config", "config_from_dict", "latest",
-           "latest_meta", "load_config", "restore", "resume_config", "save", "save_config"]
+           "latest_meta", "load_config", "restore", "resume_config", "save", "save_config",
+           "steps"]
 
 # Fields a resumed run may change: the budget, how often it checkpoints and evaluates (evaluation
 # draws from a key folded out of the state's and leaves the state alone), and where it writes.
@@ -59,14 +60,19 @@ def save(run_dir: str, step: int, state: Any, meta: dict) -> str:
     return path
 
 
-def latest(run_dir: str) -> int | None:
-    """Largest completed checkpoint step under run_dir, or None."""
+def steps(run_dir: str) -> list[int]:
+    """The completed checkpoint steps under run_dir (those with their metadata), ascending."""
     root = _root(run_dir)
     if not os.path.isdir(root):
-        return None
-    steps = [int(d) for d in os.listdir(root)
-             if d.isdigit() and os.path.isfile(os.path.join(root, d + ".json"))]
-    return max(steps) if steps else None
+        return []
+    return sorted(int(d) for d in os.listdir(root)
+                  if d.isdigit() and os.path.isfile(os.path.join(root, d + ".json")))
+
+
+def latest(run_dir: str) -> int | None:
+    """Largest completed checkpoint step under run_dir, or None."""
+    done = steps(run_dir)
+    return done[-1] if done else None
 
 
 def latest_meta(run_dir: str) -> dict | None:
@@ -87,9 +93,13 @@ def restore(run_dir: str, target: Any, step: int | None = None,
     checkpoint's metadata must equal it up to `SAFE_OVERRIDES` (`check_config`'s ValueError
     otherwise); checkpoints without a stored config dict (older runs) are not compared.
     """
-    step = latest(run_dir) if step is None else step
-    if step is None:
+    done = steps(run_dir)
+    if not done:
         raise CheckpointError(f"no checkpoint under {_root(run_dir)!r}")
+    step = done[-1] if step is None else step
+    if step not in done:
+        raise CheckpointError(f"no checkpoint at step {step} under {_root(run_dir)!r}; "
+                              f"there are {done}")
     path = os.path.join(_root(run_dir), str(step))
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
     try:

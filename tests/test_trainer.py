@@ -153,6 +153,9 @@ def test_corrupt_checkpoint_raises(runner, tmp_path):
         checkpoint.restore(str(tmp_path), state)
     with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
         checkpoint.restore(str(tmp_path / "nothing"), state)
+    # a step that was never saved names itself and the steps there are
+    with pytest.raises(checkpoint.CheckpointError, match=r"step 6 .*there are \[5\]"):
+        checkpoint.restore(str(tmp_path), state, step=6)
 
 
 @pytest.mark.slow
