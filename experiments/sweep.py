@@ -4,11 +4,10 @@
 Every (seed × hyperparameter setting) is a member of one program: the trainer's pieces
 `vmap`ped (with --members map: `lax.map`ped) over a leading member axis that is sharded over
 all visible devices. A grid over structural fields (network sizes, env, num_envs …) runs as a
-sequence of such programs. Writes
-one run directory per member, `summary.csv`/`summary.md` (final success, steps to 0.9,
-wall-clock, failed members), `curves.png` (mean ± std over seeds per setting) and `sweep.json`
-(the flags), from which `--resume DIR [--total-env-steps N]` continues the sweep from its latest
-checkpoint.
+sequence of such programs. Writes one run directory per member, `summary.csv`/`summary.md`
+(final success, steps to 0.9, wall-clock over every call of a resumed sweep, failed members),
+`curves.png` (mean ± std over seeds per setting) and `sweep.json` (the flags), from which
+`--resume DIR [--total-env-steps N]` continues the sweep from its latest checkpoint.
 
 Across processes (hosts), the same command on every process plus
 `--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed`, which takes
@@ -141,13 +140,19 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         print(f"process {jax.process_index()} of {jax.process_count()} holds members "
               f"{sorted(mine)} of {len(mems)} (process 0 runs jax's coordination service)",
               flush=True)
-    t0 = time.time()
+    t0 = t_call = time.time()  # t0: the run's clock (earlier calls included), t_call: this call's
     runner, state = init_members(program, mems, sharding, members)
     start = 0
     failed = np.zeros(len(mems), bool)
+    reached = np.full(len(mems), np.nan)  # env steps at first eval success ≥ 0.9
     if resume:
         state, meta = checkpoint.restore(out, state, config=config)  # refuses another config
         start, failed = meta["round"], np.asarray(meta["failed"], bool)
+        # what the summary needs of the earlier calls (absent in older checkpoints)
+        reached = np.array([np.nan if v is None else v
+                            for v in meta.get("reached", [None] * len(mems))], float)
+        t0 -= meta.get("wall_s", 0.0)
+    per_round = config.num_envs * program.T
     dirs = [os.path.join(out, m.name) for m in mems]
     logs = []
     for i, (m, d) in enumerate(zip(mems, dirs, strict=True)):
@@ -158,13 +163,11 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         with open(os.path.join(d, "config.json"), "w") as f:
             json.dump({**dataclasses.asdict(config), "seed": m.seed,
                        "hparams": dict(m.overrides)}, f, indent=1)
-        logs.append(Logger(d, resume))
-    per_round = config.num_envs * program.T
+        logs.append(Logger(d, start * per_round if resume else None))
     n_rounds = -(-config.total_env_steps // per_round)
     lead = jax.process_index() == 0
     bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not (progress and lead))
     success = np.full(len(mems), np.nan)
-    reached = np.full(len(mems), np.nan)  # env steps at first eval success ≥ 0.9
     last_ckpt = start * per_round
     padding = np.array([m.padding for m in mems])
 
@@ -205,13 +208,14 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         steps = (r + 1) * per_round
         # Process 0's clock decides, so that every process stops after the same round.
         out_of_time = time_limit_s is not None and bool(multihost_utils.broadcast_one_to_all(
-            np.bool_(time.time() - t0 > time_limit_s)))
+            np.bool_(time.time() - t_call > time_limit_s)))
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             record(*pending)  # the checkpoint's `failed` and the logs reach round r
             pending = None
-            checkpoint.save(out, steps, state, {"round": r + 1, "failed": failed.tolist(),
-                                                "config": dataclasses.asdict(config),
-                                                "members": len(mems)})
+            checkpoint.save(out, steps, state, {
+                "round": r + 1, "failed": failed.tolist(), "config": dataclasses.asdict(config),
+                "members": len(mems), "wall_s": time.time() - t0,
+                "reached": [None if np.isnan(v) else int(v) for v in reached]})
             last_ckpt = steps
         if out_of_time:
             if lead:

@@ -5,7 +5,9 @@ This file is the host side (the one place where Python meets jitted code): it bu
 JSONL/CSV/TensorBoard logs and orbax checkpoints, and draws the plots at the end.
 `--resume DIR` continues a run from its latest checkpoint (bit-identical on CPU) with the run's
 saved `config.json`: flags may change only `checkpoint.SAFE_OVERRIDES` (budget, checkpoint and
-eval cadence, run dir) and `--time-limit-s`; any other flag that differs is refused.
+eval cadence, run dir) and `--time-limit-s`; any other flag that differs is refused. The logs
+go on from the checkpoint's env step (rows that a run which died after it had written are
+dropped), and `wall_s` counts the earlier calls too.
 """
 
 from __future__ import annotations
@@ -59,23 +61,68 @@ def default_run_dir(config: TrainConfig) -> str:
     return os.path.join("runs", f"{config.env}-{config.preset}-s{config.seed}-{stamp}")
 
 
+def _rewrite(path: str, lines: list[str]) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.writelines(lines)
+    os.replace(tmp, path)  # a crash now leaves the old file or the new one, not half of one
+
+
+def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> list[dict]:
+    """Keep the rows up to env step `step` that are not `final`, in both logs; → the kept
+    JSONL records. Each `Logger.write` puts one line in each file, so CSV row i is JSONL line
+    i; a line that a dying run cut short is dropped."""
+    if not os.path.exists(jsonl_path):
+        return []
+    kept, keep, lines = [], [], []
+    with open(jsonl_path) as f:
+        for n, line in enumerate(f, 1):
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                print(f"{jsonl_path}: line {n} is not JSON; dropped on resume")
+                rec = None
+            keep.append(rec is not None and rec["env_steps"] <= step and not rec.get("final"))
+            if keep[-1]:
+                kept.append(rec)
+                lines.append(line.rstrip("\n") + "\n")
+    _rewrite(jsonl_path, lines)
+    if os.path.exists(csv_path):
+        with open(csv_path) as f:
+            header, *rows = f.readlines() or [""]
+        rows = [r.rstrip("\n") + "\n" for r, k in zip(rows, keep, strict=False) if k]
+        _rewrite(csv_path, [header] + rows)
+    return kept
+
+
 def scalars(metrics: dict) -> dict:
     return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
 
 
 class Logger:
-    """JSONL (everything), CSV (scalars) and TensorBoard event files in the run directory."""
+    """JSONL (everything), CSV (scalars) and TensorBoard event files in the run directory.
 
-    def __init__(self, run_dir: str, resume: bool):
+    resume_step: continue the logs of a run resumed from its checkpoint at this many env steps.
+    Rows past it (written after that checkpoint by a run that then died) and the end-of-run
+    evaluation rows (`final`) are dropped first, so that the resumed run writes each env step
+    once; `kept` holds the JSONL records that stay."""
+
+    def __init__(self, run_dir: str, resume_step: int | None = None):
         from tensorboardX import SummaryWriter
 
-        mode = "a" if resume else "w"
-        self.jsonl = open(os.path.join(run_dir, "metrics.jsonl"), mode)
+        resume = resume_step is not None
+        self.kept: list[dict] = []
+        jsonl_path = os.path.join(run_dir, "metrics.jsonl")
         self.csv_path = os.path.join(run_dir, "metrics.csv")
+        if resume:
+            self.kept = _truncate_logs(jsonl_path, self.csv_path, resume_step)
+        mode = "a" if resume else "w"
+        self.jsonl = open(jsonl_path, mode)
         self.csv_keys: list[str] | None = None
         if resume and os.path.exists(self.csv_path):
             with open(self.csv_path) as f:
-                self.csv_keys = f.readline().strip().split(",")
+                header = f.readline().strip()
+            self.csv_keys = header.split(",") if header else None
         self.csv = open(self.csv_path, mode)
         self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
 
@@ -116,17 +163,18 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
     os.makedirs(run_dir, exist_ok=True)
     program = Program(config)
     runner = Runner(program)
-    t0 = time.time()
+    t0 = t_call = time.time()  # t0: the run's clock (earlier calls included), t_call: this call's
     state = runner.init(jax.random.PRNGKey(config.seed), program.default_hparams())
     start_round = 0
     if resume:
         state, meta = checkpoint.restore(run_dir, state, config=config)
         start_round = meta["round"]
+        t0 -= meta.get("wall_s", 0.0)  # wall_s counts the run's earlier calls too
     else:
         checkpoint.save_config(run_dir, config)
     per_round = config.num_envs * program.T
     n_rounds = -(-config.total_env_steps // per_round)
-    log = Logger(run_dir, resume)
+    log = Logger(run_dir, start_round * per_round if resume else None)
     bar = tqdm(total=n_rounds * per_round, initial=start_round * per_round, unit="step",
                disable=not progress, dynamic_ncols=True)
     last: dict = {}
@@ -144,10 +192,11 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
         bar.set_postfix(success=f"{eval_success:.2f}",
                         curr=f"{record['train/curriculum_success']:.2f}",
                         sps=f"{steps / max(record['wall_s'], 1e-9):.0f}")
-        out_of_time = time_limit_s is not None and record["wall_s"] > time_limit_s
+        out_of_time = time_limit_s is not None and time.time() - t_call > time_limit_s
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             checkpoint.save(run_dir, steps, state,
-                            {"round": r + 1, "config": dataclasses.asdict(config)})
+                            {"round": r + 1, "config": dataclasses.asdict(config),
+                             "wall_s": time.time() - t0})
             last_ckpt = steps
         if out_of_time:
             break

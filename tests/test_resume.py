@@ -156,3 +156,75 @@ def test_sweep_resume_takes_the_saved_flags(tmp_path):
         f.write("{not json")
     with pytest.raises(checkpoint.CheckpointError, match="sweep.json"):
         sweep_cli.parse(["--resume", d])
+
+
+def test_logger_resume_drops_rows_past_the_checkpoint(tmp_path):
+    """Resumed from its checkpoint at 300 env steps, a run's logs keep the rows up to 300 and
+    no end-of-run evaluation row; the rows a dead run wrote after that checkpoint (and a line it
+    cut short) go, in the JSONL and the CSV alike; new rows follow under the same header."""
+    d = str(tmp_path)
+    rows = [{"env_steps": 100 * i, "a": float(i), "goals": [[i, i]]} for i in range(1, 6)]
+    log = train_cli.Logger(d)
+    for r in rows:
+        log.write(r)
+    log.write({**rows[-1], "b": 9.0, "final": True})
+    log.close()
+    with open(os.path.join(d, "metrics.jsonl"), "a") as f:
+        f.write('{"env_steps": 600, "a"')  # a dying run's last, half-written line
+    with open(os.path.join(d, "metrics.csv"), "a") as f:
+        f.write("6.0,60")
+    log = train_cli.Logger(d, resume_step=300)
+    assert log.kept == rows[:3]
+    log.write({"env_steps": 400, "a": 40.0, "goals": []})
+    log.close()
+    with open(os.path.join(d, "metrics.jsonl")) as f:
+        assert [json.loads(line) for line in f] == rows[:3] + [
+            {"env_steps": 400, "a": 40.0, "goals": []}]
+    with open(os.path.join(d, "metrics.csv")) as f:
+        assert f.read().splitlines() == ["a,env_steps", "1.0,100", "2.0,200", "3.0,300",
+                                         "40.0,400"]
+
+
+@pytest.mark.slow
+def test_sweep_resume_after_a_lost_checkpoint(tmp_path):
+    """A sweep whose last checkpoint was lost resumes from the one before: each member's log
+    then holds every round once, as the uninterrupted run wrote it; the summary's steps to 0.9
+    and wall-clock carry the earlier call's (here a first success at 400 steps written into
+    the checkpoint's metadata, as an earlier call that saw it would have)."""
+    import shutil
+
+    from experiments import sweep as sweep_cli
+    from tests.test_trainer import TINY
+
+    out = str(tmp_path / "sw")
+    per_round = TINY.num_envs * 100
+    config = resolve(dataclasses.replace(TINY, total_env_steps=3 * per_round,
+                                         checkpoint_every=per_round))
+    sweep_cli.run_program(config, [{}], 2, out, progress=False)
+    logs = sorted(d for d in os.listdir(out) if d.startswith("00"))
+    first = {}
+    for d in logs:
+        with open(os.path.join(out, d, "metrics.jsonl")) as f:
+            first[d] = [json.loads(line) for line in f]
+        assert [r["env_steps"] for r in first[d]] == [per_round, 2 * per_round, 3 * per_round]
+    root = os.path.join(out, "checkpoints")
+    shutil.rmtree(os.path.join(root, str(3 * per_round)))
+    os.remove(os.path.join(root, f"{3 * per_round}.json"))
+    meta_path = os.path.join(root, f"{2 * per_round}.json")
+    with open(meta_path) as f:
+        meta = json.load(f)
+    n = meta["members"]  # 2 seeds, padded to the host devices
+    assert meta["reached"] == [None] * n and meta["wall_s"] > 0
+    meta["reached"], meta["wall_s"] = [per_round] + [None] * (n - 1), 1e4
+    with open(meta_path, "w") as f:
+        json.dump(meta, f)
+    rows = sweep_cli.run_program(config, [{}], 2, out, resume=True, progress=False)
+    assert [r["steps_to_0.9"] for r in rows] == [per_round, None]
+    assert all(r["wall_s"] > 1e4 for r in rows)
+    for d in logs:
+        with open(os.path.join(out, d, "metrics.jsonl")) as f:
+            again = [json.loads(line) for line in f]
+        assert [r["env_steps"] for r in again] == [per_round, 2 * per_round, 3 * per_round]
+        drop = lambda r: {k: v for k, v in r.items() if k != "wall_s"}  # noqa: E731
+        assert [drop(r) for r in again] == [drop(r) for r in first[d]]
+        assert again[2]["wall_s"] > 1e4  # the run's clock goes on from the earlier calls'
