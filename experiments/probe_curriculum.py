@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import os
 from collections.abc import Callable
 
@@ -251,10 +250,10 @@ def print_history(run_dir: str, member: int, window: int) -> None:
     if not 0 <= member < len(logs):
         raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
     member_dir = os.path.join(run_dir, logs[member])
-    with open(os.path.join(member_dir, checkpoint.CONFIG_FILE)) as f:
-        saved = json.load(f)
-    saved.pop("hparams", None)  # the sweep's per-member record beside the config's fields
-    config = checkpoint.config_from_dict(saved)
+    try:  # a sweep member's config.json also holds its hparams, which the config ignores
+        config = checkpoint.load_config(member_dir)
+    except checkpoint.CheckpointError as e:
+        raise SystemExit(str(e)) from e
     line = maze_corridor(make_env(config), config.env, "--history")
     rows = goal_history(line, load_records(member_dir), window)
     total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))

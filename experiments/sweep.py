@@ -4,10 +4,11 @@
 Every (seed × hyperparameter setting) is a member of one program: the trainer's pieces
 `vmap`ped (with --members map: `lax.map`ped) over a leading member axis that is sharded over
 all visible devices. A grid over structural fields (network sizes, env, num_envs …) runs as a
-sequence of such programs. Writes one run directory per member, `summary.csv`/`summary.md`
-(final success, steps to 0.9, wall-clock over every call of a resumed sweep, failed members),
-`curves.png` (mean ± std over seeds per setting) and `sweep.json` (the flags), from which
-`--resume DIR [--total-env-steps N]` continues the sweep from its latest checkpoint.
+sequence of such programs. Writes one run directory per member (its logs, its `config.json`
+and its setting in `hparams.json`), `summary.csv`/`summary.md` (final success, steps to 0.9,
+wall-clock over every call of a resumed sweep, failed members), `curves.png` (mean ± std over
+seeds per setting) and `sweep.json` (the flags), from which `--resume DIR
+[--total-env-steps N]` continues the sweep from its latest checkpoint.
 
 Across processes (hosts), the same command on every process plus
 `--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed`, which takes
@@ -71,6 +72,7 @@ class Args(TrainArgs):
 
 
 SWEEP_FILE = "sweep.json"  # the sweep's base config, seeds and grid, read back by --resume
+HPARAMS_FILE = "hparams.json"  # a member's hyperparameter setting, beside its config.json
 
 
 def save_sweep(out: str, config: TrainConfig, seeds: int, grid: Sequence[str]) -> str:
@@ -160,9 +162,11 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             logs.append(None)
             continue
         os.makedirs(d, exist_ok=True)
-        with open(os.path.join(d, "config.json"), "w") as f:
-            json.dump({**dataclasses.asdict(config), "seed": m.seed,
-                       "hparams": dict(m.overrides)}, f, indent=1)
+        # the member's own config (its seed) as a run's, readable by checkpoint.load_config,
+        # and its hyperparameter setting beside it
+        checkpoint.save_config(d, dataclasses.replace(config, seed=m.seed))
+        with open(os.path.join(d, HPARAMS_FILE), "w") as f:
+            json.dump(dict(m.overrides), f, indent=1)
         logs.append(Logger(d, start * per_round if resume else None))
     n_rounds = -(-config.total_env_steps // per_round)
     lead = jax.process_index() == 0

@@ -710,7 +710,7 @@ def test_probe_history_from_the_log_alone(tmp_path, capsys):
     arc = np.concatenate([[0.0], np.cumsum(np.abs(np.diff(wps, axis=0)).sum(axis=1))])
     member = tmp_path / "000_default_s0"
     member.mkdir()
-    config = {**dataclasses.asdict(TrainConfig(env="PointUMaze")), "hparams": {}}
+    config = dataclasses.asdict(TrainConfig(env="PointUMaze"))
     (member / "config.json").write_text(json.dumps(config))
     recs = [{"env_steps": 100, "goals": wps[[2, 2]].tolist()},
             {"env_steps": 200, "goals": wps[[3, 3]].tolist(), "eval/success_rate": 0.5}]

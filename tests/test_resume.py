@@ -207,6 +207,11 @@ def test_sweep_resume_after_a_lost_checkpoint(tmp_path):
         with open(os.path.join(out, d, "metrics.jsonl")) as f:
             first[d] = [json.loads(line) for line in f]
         assert [r["env_steps"] for r in first[d]] == [per_round, 2 * per_round, 3 * per_round]
+        # the member's config.json is a run's config (its own seed), its setting beside it
+        assert checkpoint.load_config(os.path.join(out, d)) == dataclasses.replace(
+            config, seed=config.seed + logs.index(d))
+        with open(os.path.join(out, d, sweep_cli.HPARAMS_FILE)) as f:
+            assert json.load(f) == {}
     root = os.path.join(out, "checkpoints")
     shutil.rmtree(os.path.join(root, str(3 * per_round)))
     os.remove(os.path.join(root, f"{3 * per_round}.json"))

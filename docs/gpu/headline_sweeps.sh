@@ -33,7 +33,7 @@ COMMON="--seeds ${SEEDS:-5} $PRESET --total-env-steps 1000000 --buffer-capacity 
   --checkpoint-every 100000000 --time-limit-s $LIMIT ${EXTRA:-}"
 sync_out() {
   (cd "$WORK/sw" 2>/dev/null && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
-    -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
+    -o -name curves.png -o -name config.json -o -name hparams.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
 mkdir -p "$WORK/sw"
 for env in $ENVS; do

@@ -48,7 +48,7 @@ LIMIT=$((END - SECONDS - 70))
 echo "${#todo[@]} programs, sweep time limit ${LIMIT} s"
 sync_out() {
   (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
-    -o -name curves.png -o -name config.json \) | tar -czf "$OUT/sw.tgz" -T -)
+    -o -name curves.png -o -name config.json -o -name hparams.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
 for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur flags <<< "$run"
