@@ -68,13 +68,13 @@ def _rewrite(path: str, lines: list[str]) -> None:
     os.replace(tmp, path)  # a crash now leaves the old file or the new one, not half of one
 
 
-def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> list[dict]:
-    """Keep the rows up to env step `step` that are not `final`, in both logs; → the kept
-    JSONL records. Each `Logger.write` puts one line in each file, so CSV row i is JSONL line
-    i; a line that a dying run cut short is dropped."""
+def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> None:
+    """Keep the rows up to env step `step` that are not `final`, in both logs. Each
+    `Logger.write` puts one line in each file, so CSV row i is JSONL line i; a line that a
+    dying run cut short is dropped."""
     if not os.path.exists(jsonl_path):
-        return []
-    kept, keep, lines = [], [], []
+        return
+    keep, lines = [], []
     with open(jsonl_path) as f:
         for n, line in enumerate(f, 1):
             try:
@@ -84,7 +84,6 @@ def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> list[dict]:
                 rec = None
             keep.append(rec is not None and rec["env_steps"] <= step and not rec.get("final"))
             if keep[-1]:
-                kept.append(rec)
                 lines.append(line.rstrip("\n") + "\n")
     _rewrite(jsonl_path, lines)
     if os.path.exists(csv_path):
@@ -92,7 +91,6 @@ def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> list[dict]:
             header, *rows = f.readlines() or [""]
         rows = [r.rstrip("\n") + "\n" for r, k in zip(rows, keep, strict=False) if k]
         _rewrite(csv_path, [header] + rows)
-    return kept
 
 
 def scalars(metrics: dict) -> dict:
@@ -105,17 +103,16 @@ class Logger:
     resume_step: continue the logs of a run resumed from its checkpoint at this many env steps.
     Rows past it (written after that checkpoint by a run that then died) and the end-of-run
     evaluation rows (`final`) are dropped first, so that the resumed run writes each env step
-    once; `kept` holds the JSONL records that stay."""
+    once."""
 
     def __init__(self, run_dir: str, resume_step: int | None = None):
         from tensorboardX import SummaryWriter
 
         resume = resume_step is not None
-        self.kept: list[dict] = []
         jsonl_path = os.path.join(run_dir, "metrics.jsonl")
         self.csv_path = os.path.join(run_dir, "metrics.csv")
         if resume:
-            self.kept = _truncate_logs(jsonl_path, self.csv_path, resume_step)
+            _truncate_logs(jsonl_path, self.csv_path, resume_step)
         mode = "a" if resume else "w"
         self.jsonl = open(jsonl_path, mode)
         self.csv_keys: list[str] | None = None

@@ -174,7 +174,6 @@ def test_logger_resume_drops_rows_past_the_checkpoint(tmp_path):
     with open(os.path.join(d, "metrics.csv"), "a") as f:
         f.write("6.0,60")
     log = train_cli.Logger(d, resume_step=300)
-    assert log.kept == rows[:3]
     log.write({"env_steps": 400, "a": 40.0, "goals": []})
     log.close()
     with open(os.path.join(d, "metrics.jsonl")) as f:
