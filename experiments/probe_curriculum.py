@@ -174,8 +174,9 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
 
 def reward_sources(program: Program, st: TrainState, key: jax.Array, n: int) -> dict:
     """n main-buffer rows drawn as SAC draws its main part (HER-relabelled) → per row [n]:
-    reward, f(s′, g), f(g, g), age (transitions since the row was stored), relabelled; and
-    [m] goals of m B_f rows drawn the same way (f_φ's own training goals)."""
+    reward, f(s′, g), f(g, g), age (transitions since the row was stored), relabelled, and
+    [n, G] next_ag and goal (raw); and [m, G] goals of m B_f rows drawn the same way (f_φ's
+    own training goals)."""
     cfg, r = program.config, program.env.success_radius
     s = replay.sample(st.main, key, n, future_p=cfg.future_p, success_radius=r)
     b = replay.sample(st.bf, jax.random.fold_in(key, 1), min(n, 50_000), future_p=cfg.future_p,
@@ -187,7 +188,8 @@ def reward_sources(program: Program, st: TrainState, key: jax.Array, n: int) -> 
         "f_goal": np.asarray(potential.value(st.potential, goal, goal)),
         "age": np.asarray((st.main.ptr - s.index) % st.main.capacity),
         "relabelled": np.asarray(s.relabelled),
-        "goal": np.asarray(s.goal), "bf_goal": np.asarray(b.goal),
+        "next_ag": np.asarray(s.next_ag), "goal": np.asarray(s.goal),
+        "bf_goal": np.asarray(b.goal),
     }
 
 

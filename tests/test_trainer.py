@@ -280,3 +280,33 @@ def test_main_post_split_falls_at_the_first_success(runner):
     # the post-success part: T − (first success + 1) transitions of each reaching episode
     seg_len = np.diff(np.concatenate([[-1], np.flatnonzero(last)]))
     assert n_post == sum(100 - n for n, h in zip(seg_len, hit[last], strict=True) if h)
+
+
+def test_probe_reward_sources_match_the_reward_formula(runner):
+    """The `--rewards` probe's rows: each reward is the config's form of the f values it
+    reports (SPEC's formulas, written out here), each goal is a stored goal or, relabelled, an
+    achieved goal of the main buffer, and each age is the row's: the slot `age` transitions
+    back from the write pointer holds the row's achieved goal."""
+    from experiments.probe_curriculum import reward_sources
+
+    prog = runner.program
+    state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
+    state, _ = run_rounds(runner, state, [0, 1])
+    src = reward_sources(prog, state, jax.random.PRNGKey(3), 64)
+    f, hp, form = state.potential, state.hp, prog.config.reward_form
+    m, std = float(hp.reward_margin), float(f.stat_std)
+    ref = float(f.stat_max) if form == "official" else src["f_goal"]
+    want = src["f_next"] - (ref + m)
+    if form != "paper":
+        want = want / (2.0 * (std + 0.1))
+    want = np.minimum(want, float(hp.reward_max))
+    np.testing.assert_allclose(src["reward"], want, rtol=1e-5, atol=1e-6)
+    size = int(state.main.size)
+    achieved = np.asarray(state.main.next_ag)[:size]
+    stored = np.asarray(state.main.goal)[:size]
+    for g, rel in zip(src["goal"], src["relabelled"], strict=True):
+        assert np.any(np.all((achieved if rel else stored) == g, axis=1)), (g, rel)
+    assert src["relabelled"].any() and not src["relabelled"].all()
+    assert np.all((src["age"] >= 1) & (src["age"] <= size)), src["age"]
+    slot = (int(state.main.ptr) - src["age"]) % state.main.capacity
+    np.testing.assert_array_equal(np.asarray(state.main.next_ag)[slot], src["next_ag"])
