@@ -329,6 +329,16 @@ def main() -> None:
         raise SystemExit(f"--balanced-negatives {args.balanced_negatives}: must be > 0")
     if args.cnml_epochs is not None and args.cnml_epochs < 1:
         raise SystemExit(f"--cnml-epochs {args.cnml_epochs}: must be ≥ 1")
+    # the two modes of their own print only their own table: a flag of the others is refused
+    # rather than silently ignored
+    others = {"--path": args.path, "--cnml-hidden": args.cnml_hidden,
+              "--cnml-outer-points": args.cnml_outer_points,
+              "--balanced-negatives": args.balanced_negatives, "--cnml-epochs": args.cnml_epochs}
+    for mode, on, extra in (("--history", args.history is not None, {"--step": args.step}),
+                            ("--rewards", args.rewards, {"--history": args.history})):
+        given = [k for k, v in {**others, **extra}.items() if v not in (None, False)]
+        if on and given:
+            raise SystemExit(f"{mode} prints only its own table; drop {', '.join(given)}")
     if args.history:
         print_history(args.run_dir, args.member, args.history)
         return

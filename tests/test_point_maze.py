@@ -761,3 +761,17 @@ def test_probe_reproposals_keep_the_program_class():
     changed = [{f.name for f in dataclasses.fields(c) if getattr(c, f.name)
                 != getattr(base.config, f.name)} for c in made[1:]]
     assert changed == [set(), {"cost_v_cap"}, {"cost"}]
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--rewards", "--path"], "--rewards prints only its own table; drop --path"),
+    (["--history", "5000", "--step", "100", "--cnml-epochs", "2"],
+     "--history prints only its own table; drop --cnml-epochs, --step"),
+])
+def test_probe_modes_refuse_the_others_flags(monkeypatch, tmp_path, argv, match):
+    """A flag of another mode is an error naming it, before anything is read."""
+    from experiments import probe_curriculum
+
+    monkeypatch.setattr("sys.argv", ["probe_curriculum", str(tmp_path), *argv])
+    with pytest.raises(SystemExit, match=match):
+        probe_curriculum.main()
