@@ -252,7 +252,7 @@ def print_history(run_dir: str, member: int, window: int) -> None:
     if not 0 <= member < len(logs):
         raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
     member_dir = os.path.join(run_dir, logs[member])
-    try:  # a sweep member's config.json also holds its hparams, which the config ignores
+    try:  # a sweep member's config.json is a run's config (its setting is in hparams.json)
         config = checkpoint.load_config(member_dir)
     except checkpoint.CheckpointError as e:
         raise SystemExit(str(e)) from e
