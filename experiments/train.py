@@ -68,12 +68,13 @@ def _rewrite(path: str, lines: list[str]) -> None:
     os.replace(tmp, path)  # a crash now leaves the old file or the new one, not half of one
 
 
-def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> None:
+def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> list[str] | None:
     """Keep the rows up to env step `step` that are not `final`, in both logs. Each
     `Logger.write` puts one line in each file, so CSV row i is JSONL line i; a line that a
-    dying run cut short is dropped."""
+    dying run cut short is dropped. Returns the CSV's column names (None: no CSV header yet),
+    which the resumed run keeps writing in."""
     if not os.path.exists(jsonl_path):
-        return
+        return None
     keep, lines = [], []
     with open(jsonl_path) as f:
         for n, line in enumerate(f, 1):
@@ -86,11 +87,13 @@ def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> None:
             if keep[-1]:
                 lines.append(line.rstrip("\n") + "\n")
     _rewrite(jsonl_path, lines)
-    if os.path.exists(csv_path):
-        with open(csv_path) as f:
-            header, *rows = f.readlines() or [""]
-        rows = [r.rstrip("\n") + "\n" for r, k in zip(rows, keep, strict=False) if k]
-        _rewrite(csv_path, [header] + rows)
+    if not os.path.exists(csv_path):
+        return None
+    with open(csv_path) as f:
+        header, *rows = f.readlines() or [""]
+    rows = [r.rstrip("\n") + "\n" for r, k in zip(rows, keep, strict=False) if k]
+    _rewrite(csv_path, [header] + rows)
+    return header.strip().split(",") if header.strip() else None
 
 
 def scalars(metrics: dict) -> dict:
@@ -111,15 +114,11 @@ class Logger:
         resume = resume_step is not None
         jsonl_path = os.path.join(run_dir, "metrics.jsonl")
         self.csv_path = os.path.join(run_dir, "metrics.csv")
+        self.csv_keys: list[str] | None = None
         if resume:
-            _truncate_logs(jsonl_path, self.csv_path, resume_step)
+            self.csv_keys = _truncate_logs(jsonl_path, self.csv_path, resume_step)
         mode = "a" if resume else "w"
         self.jsonl = open(jsonl_path, mode)
-        self.csv_keys: list[str] | None = None
-        if resume and os.path.exists(self.csv_path):
-            with open(self.csv_path) as f:
-                header = f.readline().strip()
-            self.csv_keys = header.split(",") if header else None
         self.csv = open(self.csv_path, mode)
         self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
 
