@@ -37,7 +37,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from experiments.train import Args as TrainArgs
-from experiments.train import Logger, config_of
+from experiments.train import Clock, Logger, config_of
 from outpace_jax import checkpoint
 from outpace_jax import sweep as sw
 from outpace_jax.config import TrainConfig
@@ -142,7 +142,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         print(f"process {jax.process_index()} of {jax.process_count()} holds members "
               f"{sorted(mine)} of {len(mems)} (process 0 runs jax's coordination service)",
               flush=True)
-    t0 = t_call = time.time()  # t0: the run's clock (earlier calls included), t_call: this call's
+    clock = Clock()
     runner, state = init_members(program, mems, sharding, members)
     start = 0
     failed = np.zeros(len(mems), bool)
@@ -153,7 +153,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         # what the summary needs of the earlier calls (absent in older checkpoints)
         reached = np.array([np.nan if v is None else v
                             for v in meta.get("reached", [None] * len(mems))], float)
-        t0 -= meta.get("wall_s", 0.0)
+        clock.earlier_s = meta.get("wall_s", 0.0)
     per_round = config.num_envs * program.T
     dirs = [os.path.join(out, m.name) for m in mems]
     logs = []
@@ -182,7 +182,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         host = _gathered(metrics, f"{out} round {r}", sync_timeout_s)
         goals = host.pop("goals")
         steps = (r + 1) * per_round
-        wall = time.time() - t0
+        wall = clock.run_s()
         for i, log in enumerate(logs):
             row = {k: float(v[i]) for k, v in host.items()}
             # A member whose numbers went non-finite is marked failed; the others go on.
@@ -212,13 +212,13 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         steps = (r + 1) * per_round
         # Process 0's clock decides, so that every process stops after the same round.
         out_of_time = time_limit_s is not None and bool(multihost_utils.broadcast_one_to_all(
-            np.bool_(time.time() - t_call > time_limit_s)))
+            np.bool_(clock.call_s() > time_limit_s)))
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             record(*pending)  # the checkpoint's `failed` and the logs reach round r
             pending = None
             checkpoint.save(out, steps, state, {
                 "round": r + 1, "failed": failed.tolist(), "config": dataclasses.asdict(config),
-                "members": len(mems), "wall_s": time.time() - t0,
+                "members": len(mems), "wall_s": clock.run_s(),
                 "reached": [None if np.isnan(v) else int(v) for v in reached]})
             last_ckpt = steps
         if out_of_time:
@@ -228,7 +228,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             break
     bar.close()
     final = _gathered(runner.evaluate(state), f"{out} final", sync_timeout_s)
-    wall = time.time() - t0
+    wall = clock.run_s()
     rows = []
     for i, (m, log) in enumerate(zip(mems, logs, strict=True)):
         if m.padding:

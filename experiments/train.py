@@ -96,6 +96,20 @@ def _truncate_logs(jsonl_path: str, csv_path: str, step: int) -> list[str] | Non
     return header.strip().split(",") if header.strip() else None
 
 
+class Clock:
+    """A run's wall-clock over all its calls (a resumed run starts from its checkpoint's
+    `wall_s`) beside this call's own, which time limits are measured on."""
+
+    def __init__(self):
+        self.start, self.earlier_s = time.time(), 0.0
+
+    def run_s(self) -> float:
+        return self.earlier_s + time.time() - self.start
+
+    def call_s(self) -> float:
+        return time.time() - self.start
+
+
 def scalars(metrics: dict) -> dict:
     return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
 
@@ -159,13 +173,13 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
     os.makedirs(run_dir, exist_ok=True)
     program = Program(config)
     runner = Runner(program)
-    t0 = t_call = time.time()  # t0: the run's clock (earlier calls included), t_call: this call's
+    clock = Clock()
     state = runner.init(jax.random.PRNGKey(config.seed), program.default_hparams())
     start_round = 0
     if resume:
         state, meta = checkpoint.restore(run_dir, state, config=config)
         start_round = meta["round"]
-        t0 -= meta.get("wall_s", 0.0)  # wall_s counts the run's earlier calls too
+        clock.earlier_s = meta.get("wall_s", 0.0)
     else:
         checkpoint.save_config(run_dir, config)
     per_round = config.num_envs * program.T
@@ -179,7 +193,7 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
     for r in range(start_round, n_rounds):
         state, metrics = runner.train_round(state, schedule(config, r))
         steps = (r + 1) * per_round
-        record = {"round": r, "env_steps": steps, "wall_s": time.time() - t0,
+        record = {"round": r, "env_steps": steps, "wall_s": clock.run_s(),
                   **scalars(metrics), "goals": np.asarray(state.goals).round(3).tolist()}
         log.write(record)
         last = record
@@ -188,11 +202,11 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
         bar.set_postfix(success=f"{eval_success:.2f}",
                         curr=f"{record['train/curriculum_success']:.2f}",
                         sps=f"{steps / max(record['wall_s'], 1e-9):.0f}")
-        out_of_time = time_limit_s is not None and time.time() - t_call > time_limit_s
+        out_of_time = time_limit_s is not None and clock.call_s() > time_limit_s
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             checkpoint.save(run_dir, steps, state,
                             {"round": r + 1, "config": dataclasses.asdict(config),
-                             "wall_s": time.time() - t0})
+                             "wall_s": clock.run_s()})
             last_ckpt = steps
         if out_of_time:
             break
