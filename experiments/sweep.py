@@ -147,12 +147,15 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     start = 0
     failed = np.zeros(len(mems), bool)
     reached = np.full(len(mems), np.nan)  # env steps at first eval success ≥ 0.9
+    success = np.full(len(mems), np.nan)  # the last eval success (the progress bar's)
     if resume:
         state, meta = checkpoint.restore(out, state, config=config)  # refuses another config
         start, failed = meta["round"], np.asarray(meta["failed"], bool)
         # what the summary needs of the earlier calls (absent in older checkpoints)
         reached = np.array([np.nan if v is None else v
                             for v in meta.get("reached", [None] * len(mems))], float)
+        success = np.array([np.nan if v is None else v
+                            for v in meta.get("success", [None] * len(mems))], float)
         clock.earlier_s = meta.get("wall_s", 0.0)
     per_round = config.num_envs * program.T
     dirs = [os.path.join(out, m.name) for m in mems]
@@ -171,7 +174,6 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     n_rounds = -(-config.total_env_steps // per_round)
     lead = jax.process_index() == 0
     bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not (progress and lead))
-    success = np.full(len(mems), np.nan)
     last_ckpt = start * per_round
     padding = np.array([m.padding for m in mems])
 
@@ -194,9 +196,9 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             if log is not None:
                 log.write({"round": r, "env_steps": steps, "wall_s": wall, **row,
                            "failed": bool(failed[i]), "goals": goals[i].round(3).tolist()})
-        live = ~failed & ~padding
+        shown = success[~failed & ~padding & ~np.isnan(success)]
         bar.update(1)
-        bar.set_postfix(steps=steps, success=f"{np.nanmean(np.where(live, success, np.nan)):.2f}",
+        bar.set_postfix(steps=steps, success=f"{shown.mean():.2f}" if shown.size else "—",
                         failed=int(failed.sum()))
 
     pending = None
@@ -219,7 +221,8 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             checkpoint.save(out, steps, state, {
                 "round": r + 1, "failed": failed.tolist(), "config": dataclasses.asdict(config),
                 "members": len(mems), "wall_s": clock.run_s(),
-                "reached": [None if np.isnan(v) else int(v) for v in reached]})
+                "reached": [None if np.isnan(v) else int(v) for v in reached],
+                "success": [None if np.isnan(v) else float(v) for v in success]})
             last_ckpt = steps
         if out_of_time:
             if lead:

@@ -219,6 +219,11 @@ def test_sweep_resume_after_a_lost_checkpoint(tmp_path):
         meta = json.load(f)
     n = meta["members"]  # 2 seeds, padded to the host devices
     assert meta["reached"] == [None] * n and meta["wall_s"] > 0
+    # the progress bar's last eval success per member, as the logs have it at that step
+    for i, d in enumerate(logs):
+        evals = [r["eval/success_rate"] for r in first[d]
+                 if r["env_steps"] <= 2 * per_round and "eval/success_rate" in r]
+        assert evals and meta["success"][i] == evals[-1]
     meta["reached"], meta["wall_s"] = [per_round] + [None] * (n - 1), 1e4
     with open(meta_path, "w") as f:
         json.dump(meta, f)
