@@ -126,10 +126,11 @@ def base_states():
     return out
 
 
-def with_curriculum(state, name, seed=0):
+def with_curriculum(state, name, seed=0, reward=None):
     """(program, state): `state` with the curriculum `name`'s own init (same structure
-    elsewhere: the curriculum only changes `curriculum_state` and `goals`)."""
-    prog = Program(dataclasses.replace(TINY, curriculum=name))
+    elsewhere: the curriculum only changes `curriculum_state` and `goals`); reward: the
+    config's `reward` (None: the curriculum's default)."""
+    prog = Program(dataclasses.replace(TINY, curriculum=name, reward=reward))
     cs, goals = prog.curriculum.init(prog, jax.random.PRNGKey(100 + seed), state.goals)
     return prog, state.replace(curriculum_state=cs, goals=goals)
 
@@ -292,8 +293,9 @@ def test_hgg_goals_match_numpy_and_scipy():
     assert {tuple(g) for g in want} == toward
 
 
-def test_hgg_propose_moves_toward_g_plus(base_states):
-    prog, state = with_curriculum(base_states[0], "hgg")
+@pytest.mark.parametrize("reward", ["sparse", "potential"])
+def test_hgg_propose_moves_toward_g_plus(base_states, reward):
+    prog, state = with_curriculum(base_states[0], "hgg", reward=reward)
     T = prog.T
     ag, valid = _hand_pool(T)
     pool = state.pool.replace(ag=jnp.asarray(ag), valid=jnp.asarray(valid))
@@ -307,12 +309,14 @@ def test_hgg_propose_moves_toward_g_plus(base_states):
     np.testing.assert_array_equal(np.asarray(state.curriculum_state.start_obs), obs0)
     new, m = jax.jit(prog.propose)(state)
     goals = np.asarray(new.goals)
-    # V from the critic by hand (twin min at the deterministic action, clipped)
+    # V from the critic by hand (twin min at the deterministic action, clipped to the sparse
+    # return range with the sparse reward only)
     obs = prog.policy_obs(jnp.asarray(raw), jnp.repeat(jnp.asarray(ag[:, :1]), T + 1, axis=1),
                           jnp.asarray(ag)).reshape(-1, prog.O + 4)
     a = sac.act(state.sac, obs, jax.random.PRNGKey(0), True)
-    q = np.asarray(sac.q_values(state.sac.config, state.sac.critic_params, obs, a))
-    values = np.clip(q.min(0), -100.0, 0.0).reshape(8, T + 1)
+    q = np.asarray(sac.q_values(state.sac.config, state.sac.critic_params, obs, a)).min(0)
+    assert np.any(q > 0.0)  # the clip changes some values, so the two cases differ
+    values = (np.clip(q, -100.0, 0.0) if reward == "sparse" else q).reshape(8, T + 1)
     # G+ and target starts as propose draws them
     _, k1, k2 = jax.random.split(state.rng, 3)
     gp = np.asarray(state.outcomes)[np.asarray(jax.random.choice(

@@ -13,9 +13,9 @@ minimum-cost assignment (each trajectory at most once: `curriculum.propose_goals
 writes the value term V/L; the HGG code scales V ∈ [−1/(1 − γ), 0] by (1 − γ)·max_dis, so L
 is relative to the task's size, and so does this module. V(s₀, g) = min over the twin critics
 of Q(s₀, π(s₀, g), g) with the policy's deterministic action (HGG: DDPG's critic and actor),
-clipped to [−1/(1 − γ), 0], the range of the sparse reward's returns (the default reward of
-this curriculum). Constants: c = `TrainConfig.hgg_c` (3.0), L = `TrainConfig.hgg_L` (5.0),
-the HGG paper's defaults.
+clipped to [−1/(1 − γ), 0], the range of the sparse reward's returns, with the sparse reward
+(this curriculum's default; with `reward="potential"` V is not clipped). Constants:
+c = `TrainConfig.hgg_c` (3.0), L = `TrainConfig.hgg_L` (5.0), the HGG paper's defaults.
 
 Simplifications: HGG's pool holds its last 1,000 trajectories and the candidates are every
 state of each; here the pool is the trainer's (`pool_trajectories`, 100 by default) and every
@@ -68,7 +68,8 @@ def start_values(program: Program, state: TrainState, start_obs: jax.Array,
                  ag: jax.Array) -> jax.Array:
     """V(s₀_p, ag[p, s]) [P, S] for start observations start_obs [P, O] and goals ag [P, S, G]:
     min over the twin critics at the policy's deterministic action, clipped to the sparse
-    return range [−1/(1 − γ), 0]."""
+    return range [−1/(1 − γ), 0] with the sparse reward (a value outside it is the critic's
+    error); with the shaped reward, whose returns have no fixed range, unclipped."""
     P, S, G = ag.shape
     raw = jnp.broadcast_to(start_obs[:, None], (P, S, start_obs.shape[-1]))
     ag0 = jnp.broadcast_to(ag[:, :1], (P, S, G))
@@ -76,7 +77,9 @@ def start_values(program: Program, state: TrainState, start_obs: jax.Array,
     # deterministic: the key is unused
     action = sac.act(state.sac, obs, jax.random.PRNGKey(0), True)
     q = sac.q_values(state.sac.config, state.sac.critic_params, obs, action)  # [2, P·S]
-    v = jnp.clip(jnp.min(q, axis=0), -1.0 / (1.0 - state.hp.gamma), 0.0)
+    v = jnp.min(q, axis=0)
+    if program.config.reward == "sparse":
+        v = jnp.clip(v, -1.0 / (1.0 - state.hp.gamma), 0.0)
     return v.reshape(P, S)
 
 
