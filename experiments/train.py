@@ -176,9 +176,11 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
     clock = Clock()
     state = runner.init(jax.random.PRNGKey(config.seed), program.default_hparams())
     start_round = 0
+    eval_success: float | None = None
     if resume:
         state, meta = checkpoint.restore(run_dir, state, config=config)
         start_round = meta["round"]
+        eval_success = meta.get("success")  # the progress bar's last eval (older: absent)
         clock.earlier_s = meta.get("wall_s", 0.0)
     else:
         checkpoint.save_config(run_dir, config)
@@ -189,7 +191,6 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
                disable=not progress, dynamic_ncols=True)
     last: dict = {}
     last_ckpt = start_round * per_round
-    eval_success = float("nan")
     for r in range(start_round, n_rounds):
         state, metrics = runner.train_round(state, schedule(config, r))
         steps = (r + 1) * per_round
@@ -199,14 +200,14 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
         last = record
         eval_success = record.get("eval/success_rate", eval_success)
         bar.update(per_round)
-        bar.set_postfix(success=f"{eval_success:.2f}",
+        bar.set_postfix(success="—" if eval_success is None else f"{eval_success:.2f}",
                         curr=f"{record['train/curriculum_success']:.2f}",
                         sps=f"{steps / max(record['wall_s'], 1e-9):.0f}")
         out_of_time = time_limit_s is not None and clock.call_s() > time_limit_s
         if steps - last_ckpt >= config.checkpoint_every or r == n_rounds - 1 or out_of_time:
             checkpoint.save(run_dir, steps, state,
                             {"round": r + 1, "config": dataclasses.asdict(config),
-                             "wall_s": clock.run_s()})
+                             "wall_s": clock.run_s(), "success": eval_success})
             last_ckpt = steps
         if out_of_time:
             break

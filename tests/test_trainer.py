@@ -174,6 +174,10 @@ def test_short_cpu_run_moves_curriculum_away_from_start(tmp_path):
     assert dist[0] < 1.0  # the first goals sit at the start
     assert np.mean(dist[-3:]) > dist[0] + 3.0, dist
     assert (tmp_path / "curriculum.png").exists() and (tmp_path / "heatmaps.png").exists()
+    # the last checkpoint carries the progress bar's last eval success for a resume
+    evals = [r["eval/success_rate"] for r in rows
+             if "eval/success_rate" in r and not r.get("final")]
+    assert evals and checkpoint.latest_meta(str(tmp_path))["success"] == evals[-1]
 
 
 def test_batched_init_on_one_cpu_device_does_not_hang():
