@@ -14,13 +14,27 @@ import dataclasses
 from typing import TYPE_CHECKING, Any
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
+from outpace_jax import sac
+
 if TYPE_CHECKING:  # the trainer imports the curricula, not the other way round
-    from outpace_jax import sac
     from outpace_jax.trainer import Program, TrainState
 
-__all__ = ["Curriculum", "Episodes"]
+__all__ = ["Curriculum", "Episodes", "policy_value"]
+
+
+def policy_value(program: Program, state: TrainState, x: jax.Array) -> jax.Array:
+    """V [N] of policy inputs x [N, D] (`Program.policy_obs`): the minimum of the twin critics
+    at the actor's deterministic action. With the sparse reward it is clipped to the range of
+    that reward's returns, [−1/(1 − γ), 0]: a value outside it is the critic's error, not
+    information about the goal. The shaped reward's returns have no fixed range: unclipped."""
+    action = sac.act(state.sac, x, jax.random.PRNGKey(0), True)  # deterministic: key unused
+    v = jnp.min(sac.q_values(state.sac.config, state.sac.critic_params, x, action), axis=0)
+    if program.config.reward == "sparse":
+        v = jnp.clip(v, -1.0 / (1.0 - state.hp.gamma), 0.0)
+    return v
 
 
 @struct.dataclass

@@ -32,8 +32,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from outpace_jax import curriculum, sac
-from outpace_jax.curricula.base import Curriculum, Episodes
+from outpace_jax import curriculum
+from outpace_jax.curricula.base import Curriculum, Episodes, policy_value
 
 if TYPE_CHECKING:
     from outpace_jax.trainer import Program, TrainState
@@ -67,20 +67,12 @@ def hgg_costs(ag: jax.Array, values: jax.Array, goals_plus: jax.Array, target_st
 def start_values(program: Program, state: TrainState, start_obs: jax.Array,
                  ag: jax.Array) -> jax.Array:
     """V(s₀_p, ag[p, s]) [P, S] for start observations start_obs [P, O] and goals ag [P, S, G]:
-    min over the twin critics at the policy's deterministic action, clipped to the sparse
-    return range [−1/(1 − γ), 0] with the sparse reward (a value outside it is the critic's
-    error); with the shaped reward, whose returns have no fixed range, unclipped."""
+    `base.policy_value` (clipped to the sparse return range with the sparse reward only)."""
     P, S, G = ag.shape
     raw = jnp.broadcast_to(start_obs[:, None], (P, S, start_obs.shape[-1]))
     ag0 = jnp.broadcast_to(ag[:, :1], (P, S, G))
     obs = program.policy_obs(raw, ag0, ag).reshape(P * S, -1)
-    # deterministic: the key is unused
-    action = sac.act(state.sac, obs, jax.random.PRNGKey(0), True)
-    q = sac.q_values(state.sac.config, state.sac.critic_params, obs, action)  # [2, P·S]
-    v = jnp.min(q, axis=0)
-    if program.config.reward == "sparse":
-        v = jnp.clip(v, -1.0 / (1.0 - state.hp.gamma), 0.0)
-    return v.reshape(P, S)
+    return policy_value(program, state, obs).reshape(P, S)
 
 
 def hgg_goals(ag: jax.Array, values: jax.Array, valid: jax.Array, goals_plus: jax.Array,

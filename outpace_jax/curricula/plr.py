@@ -24,7 +24,7 @@ which an episode last played it (staleness c − C_i, c the episodes observed so
 
    r_t and d_t SAC's reward and done (success) of the transition, V(s, g) the minimum of the
    twin critics at the actor's deterministic action (clipped to the sparse return range
-   [−1/(1 − γ), 0] with the sparse reward, as `hgg.start_values`), λ = `plr_gae_lambda`; a
+   [−1/(1 − γ), 0] with the sparse reward: `base.policy_value`), λ = `plr_gae_lambda`; a
    transition cut by the horizon bootstraps from V(s_n, g), as SAC's target does. The
    positive part, because with the sparse reward a negative error mostly means a critic
    optimistic about a goal the agent does not reach, while Â > 0 means the agent did better
@@ -49,8 +49,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from outpace_jax import sac
-from outpace_jax.curricula.base import Curriculum, Episodes
+from outpace_jax.curricula.base import Curriculum, Episodes, policy_value
 from outpace_jax.curricula.uniform import free_test, goal_box, sample_free
 
 if TYPE_CHECKING:
@@ -186,15 +185,8 @@ def record_levels(levels: LevelBuffer, count: jax.Array, goal: jax.Array, score:
 def episode_values(program: Program, state: TrainState, obs: jax.Array, ag: jax.Array,
                    goal: jax.Array) -> jax.Array:
     """V(s, g) [N]: raw observations obs [N, O], achieved goals ag [N, G], goals goal [N, G];
-    the minimum of the twin critics at the actor's deterministic action, clipped to
-    [−1/(1 − γ), 0] with the sparse reward (values outside it are errors of the critic, not
-    information about the goal)."""
-    x = program.policy_obs(obs, ag, goal)
-    action = sac.act(state.sac, x, jax.random.PRNGKey(0), True)  # deterministic: key unused
-    v = jnp.min(sac.q_values(state.sac.config, state.sac.critic_params, x, action), axis=0)
-    if program.config.reward == "sparse":
-        v = jnp.clip(v, -1.0 / (1.0 - state.hp.gamma), 0.0)
-    return v
+    `base.policy_value` (clipped to [−1/(1 − γ), 0] with the sparse reward)."""
+    return policy_value(program, state, program.policy_obs(obs, ag, goal))
 
 
 def positive_value_loss(values: jax.Array, reward: jax.Array, done: jax.Array,
