@@ -109,6 +109,16 @@ def parse(argv: Sequence[str] | None = None) -> Args:
     return tyro.cli(Args, args=argv, default=defaults)
 
 
+def _to_meta(values: np.ndarray, cast: type) -> list:
+    """Per-member values [M] (NaN: none yet) as checkpoint metadata (JSON: None for NaN)."""
+    return [None if np.isnan(v) else cast(v) for v in values]
+
+
+def _from_meta(meta: dict, key: str, n: int) -> np.ndarray:
+    """`_to_meta`'s list under `key` back to [n] floats (all NaN where the metadata lacks it)."""
+    return np.array([np.nan if v is None else v for v in meta.get(key, [None] * n)], float)
+
+
 def init_members(program: Program, mems: list[sw.Member], sharding: jax.sharding.Sharding,
                  members: Literal["vmap", "map"] = "vmap") -> tuple[Runner, TrainState]:
     """The Runner over `mems` and their initial TrainState (leading member axis, laid out by
@@ -151,11 +161,8 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     if resume:
         state, meta = checkpoint.restore(out, state, config=config)  # refuses another config
         start, failed = meta["round"], np.asarray(meta["failed"], bool)
-        # what the summary needs of the earlier calls (absent in older checkpoints)
-        reached = np.array([np.nan if v is None else v
-                            for v in meta.get("reached", [None] * len(mems))], float)
-        success = np.array([np.nan if v is None else v
-                            for v in meta.get("success", [None] * len(mems))], float)
+        # what the summary and the bar need of the earlier calls (absent in older checkpoints)
+        reached, success = (_from_meta(meta, k, len(mems)) for k in ("reached", "success"))
         clock.earlier_s = meta.get("wall_s", 0.0)
     per_round = config.num_envs * program.T
     dirs = [os.path.join(out, m.name) for m in mems]
@@ -221,8 +228,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             checkpoint.save(out, steps, state, {
                 "round": r + 1, "failed": failed.tolist(), "config": dataclasses.asdict(config),
                 "members": len(mems), "wall_s": clock.run_s(),
-                "reached": [None if np.isnan(v) else int(v) for v in reached],
-                "success": [None if np.isnan(v) else float(v) for v in success]})
+                "reached": _to_meta(reached, int), "success": _to_meta(success, float)})
             last_ckpt = steps
         if out_of_time:
             if lead:
