@@ -62,9 +62,49 @@ def compute_maps(program, state, n: int = 64) -> dict:
             "final_goal": final, "low": low, "high": high}
 
 
+def env_map(env_name: str, env_options: tuple[str, ...] = (), n: int = 128) -> dict:
+    """The env's free space over its first two goal coordinates (walls for the mazes, all free
+    on the Sawyer table), its goal bounds and final goal: what `compute_maps` gives without a
+    trained state, for drawing a curriculum from its logs alone."""
+    import envs_mjx
+
+    env = envs_mjx.make(env_name, **envs_mjx.base.parse_options(env_options))
+    low, high = np.asarray(env.goal_low), np.asarray(env.goal_high)
+    xx, yy, pts = _grid(low, high, n)
+    free = np.asarray(env.is_free(pts)) if hasattr(env, "is_free") else np.ones(len(pts), bool)
+    return {"xx": xx, "yy": yy, "free": free.reshape(xx.shape),
+            "final_goal": np.asarray(env.final_goal), "low": low, "high": high}
+
+
 def _walls(ax, maps):
     wall = np.ma.masked_where(maps["free"], np.ones_like(maps["xx"]))
     ax.pcolormesh(maps["xx"], maps["yy"], wall, cmap="Greys", vmin=0, vmax=1.5, shading="auto")
+    ax.set(xlim=(maps["low"][0], maps["high"][0]), ylim=(maps["low"][1], maps["high"][1]))
+
+
+def curriculum_panels(run_dirs: list[str], maps: dict, path: str, title: str,
+                      every: int = 1) -> None:
+    """Paper Fig. 3 for a sweep: one panel per member, its training goals (every `every`-th
+    logged round) on the map, coloured by env steps, with the final goal."""
+    n = len(run_dirs)
+    fig, axes = plt.subplots(1, n, figsize=(3.3 * n + 0.8, 3.6), squeeze=False)
+    sc = None
+    for ax, run_dir in zip(axes[0], run_dirs):
+        goals = [(r["env_steps"], np.asarray(r["goals"]))
+                 for r in load_records(run_dir) if "goals" in r][::every]
+        _walls(ax, maps)
+        if goals:
+            steps = np.concatenate([np.full(len(g), s) for s, g in goals])
+            pts = np.concatenate([g for _, g in goals])
+            sc = ax.scatter(pts[:, 0], pts[:, 1], c=steps, s=3, cmap="viridis", alpha=0.6)
+        ax.plot(*maps["final_goal"][:2], "r*", ms=12)
+        ax.set(title=os.path.basename(os.path.normpath(run_dir)), aspect="equal")
+        ax.tick_params(labelsize=7)
+    if sc is not None:
+        fig.colorbar(sc, ax=list(axes[0]), label="env steps", shrink=0.85)
+    fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
 
 
 def redraw(run_dir: str) -> list[str]:

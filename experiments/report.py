@@ -9,18 +9,21 @@ OUT_DIR:
 - summary.md: per seed the env steps at which eval success first reached 0.9, the final
   success, env steps and wall-clock; then the median over seeds;
 - curves.png: eval success and curriculum distance to the final goal (paper Fig. 4), mean ±
-  standard error over seeds.
+  standard error over seeds;
+- curriculum.png: each seed's training goals on the maze map / the table, coloured by env steps
+  (paper Fig. 3), from the goals the sweep logs every round and the env's map.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 
 import numpy as np
 
-from experiments.plot import load_records
+from experiments.plot import curriculum_panels, env_map, load_records
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
            "train/goal_to_final", "train/goal_to_final_min", "train/touched_final",
@@ -47,6 +50,12 @@ def steps_to(rows: list[dict], level: float = 0.9) -> int | None:
         if r["eval/success_rate"] >= level:
             return int(r["env_steps"])
     return None
+
+
+def median_steps(steps: list[int | None]) -> float:
+    """Median over seeds of the steps to 0.9. A seed that never reached it counts as beyond its
+    budget (+inf), so the median is inf when half the seeds or more never did; nan for none."""
+    return float(np.median([np.inf if s is None else s for s in steps])) if steps else np.nan
 
 
 def member_dirs(sweep_dir: str) -> list[str]:
@@ -77,19 +86,24 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
                       "env_steps": int(rows[-1]["env_steps"]),
                       "wall_s": round(float(rows[-1]["wall_s"]), 1)})
     reached = [t["steps_to_0.9"] for t in table if t["steps_to_0.9"] is not None]
+    med = median_steps([t["steps_to_0.9"] for t in table])
     lines = [f"# {label}", "",
              "| member | steps to 0.9 | final success | env steps | wall-clock (s) |",
              "|---|---|---|---|---|"]
     lines += [f"| {t['member']} | {t['steps_to_0.9'] or '—'} | {t['final_success']:.2f} | "
               f"{t['env_steps']:,} | {t['wall_s']} |" for t in table]
-    # A seed that never reached 0.9 counts as beyond its budget: the median is then a bound.
-    unreached = [np.inf] * (len(table) - len(reached))
-    med = np.median(reached + unreached) if table else np.nan
     lines += ["", f"Seeds reaching 0.9: {len(reached)} / {len(table)}; median steps to 0.9: "
               + (f"{med:,.0f}" if np.isfinite(med) else "not reached by half the seeds")]
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     _plot(curves, os.path.join(out, "curves.png"), label)
+    with open(os.path.join(sweep_dir, members[0], "config.json")) as f:
+        config = json.load(f)
+    # The goals are logged once per round: thin them to ≈ 300 rounds per panel.
+    rounds = sum(1 for r in load_records(os.path.join(sweep_dir, members[0])) if "goals" in r)
+    curriculum_panels([os.path.join(sweep_dir, m) for m in members],
+                      env_map(config["env"], tuple(config.get("env_options", ()))),
+                      os.path.join(out, "curriculum.png"), label, every=max(1, rounds // 300))
     return table
 
 

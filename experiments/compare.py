@@ -1,0 +1,141 @@
+"""Curricula side by side:  python -m experiments.compare OUT_STEM DIR[=LABEL] DIR[=LABEL] ...
+
+Reads result folders written by `experiments.report` (one CSV per seed, a row per evaluation)
+and writes
+- OUT_STEM.md: per folder the seeds reaching eval success 0.9, the steps to 0.9 per seed and
+  their median (an unreached seed counts as +inf, as in `report`), the final success per seed and
+  the env steps the seeds ran;
+- OUT_STEM.png: eval success and the curriculum goals' distance to the final goal, mean ± standard
+  error over seeds, one curve per folder (paper Fig. 5 / Fig. 4).
+
+    python -m experiments.compare docs/results/PointUMaze/curricula \\
+        docs/results/PointUMaze/official=outpace docs/results/PointUMaze/official-hgg=hgg
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import warnings
+
+import numpy as np
+
+from experiments.report import median_steps
+
+PANELS = (("eval/success_rate", "eval success rate"),
+          ("train/goal_to_final", "curriculum goal to final goal"))
+
+
+def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
+    """One dict per seed CSV in `folder` (sorted by name): column → float array, '' → nan."""
+    names = sorted(n for n in os.listdir(folder) if n.endswith(".csv"))
+    if not names:
+        raise ValueError(f"no per-seed CSV files in {folder!r}")
+    seeds = []
+    for n in names:
+        with open(os.path.join(folder, n), newline="") as f:
+            rows = list(csv.DictReader(f))
+        if not rows:
+            raise ValueError(f"{os.path.join(folder, n)!r} has no rows")
+        missing = {"env_steps", "eval/success_rate"} - set(rows[0])
+        if missing:
+            raise ValueError(f"{os.path.join(folder, n)!r} lacks the column(s) {sorted(missing)}")
+        seeds.append({k: np.array([float(r[k]) if r[k] != "" else np.nan for r in rows])
+                      for k in rows[0]})
+    return seeds
+
+
+def first_reach(seed: dict[str, np.ndarray], level: float = 0.9) -> int | None:
+    """Env steps of the first evaluation with success ≥ level, None if none."""
+    hit = np.flatnonzero(seed["eval/success_rate"] >= level)
+    return int(seed["env_steps"][hit[0]]) if hit.size else None
+
+
+def summary_rows(folders: dict[str, list[dict]]) -> list[str]:
+    """The markdown table, one row per folder (label → seeds)."""
+    lines = ["| curriculum | seeds ≥ 0.9 | steps to 0.9, each seed | median | final success, each seed "
+             "| env steps run |", "|---|---|---|---|---|---|"]
+    for label, seeds in folders.items():
+        steps = [first_reach(s) for s in seeds]
+        med = median_steps(steps)
+        reached = sum(s is not None for s in steps)
+        lines.append(
+            f"| {label} | {reached} / {len(seeds)} | "
+            + ", ".join("—" if s is None else f"{s / 1000:.1f}k" for s in steps)
+            + f" | {f'{med / 1000:.1f}k' if np.isfinite(med) else '—'} | "
+            + ", ".join(f"{s['eval/success_rate'][-1]:.1f}" for s in seeds)
+            + " | " + ", ".join(sorted({f"{int(s['env_steps'][-1]):,}" for s in seeds})) + " |")
+    return lines
+
+
+def mean_se(seeds: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, mean and standard error over seeds of column `key`, on the evaluations all seeds ran
+    (the seeds of one sweep share their evaluation steps)."""
+    n = min(len(s["env_steps"]) for s in seeds)
+    x = seeds[0]["env_steps"][:n]
+    for s in seeds[1:]:
+        if not np.array_equal(s["env_steps"][:n], x):
+            raise ValueError("the seeds of one folder must share their evaluation steps")
+    y = np.stack([s.get(key, np.full(len(s["env_steps"]), np.nan))[:n] for s in seeds])
+    with warnings.catch_warnings():  # an all-nan column (`none` has no curriculum distance)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(y, 0)
+        se = np.nanstd(y, 0) / np.sqrt(np.maximum(np.sum(np.isfinite(y), 0), 1))
+    return x, mean, se
+
+
+def plot(folders: dict[str, list[dict]], path: str, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for (key, name), ax in zip(PANELS, axes):
+        for label, seeds in folders.items():
+            x, mean, se = mean_se(seeds, key)
+            if np.all(np.isnan(mean)):
+                continue
+            (line,) = ax.plot(x, mean, lw=1.8, label=f"{label} (n={len(seeds)})")
+            ax.fill_between(x, mean - se, mean + se, color=line.get_color(), alpha=0.18)
+        ax.set(xlabel="env steps", ylabel=name)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.05, 1.05)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def parse_folder_args(specs: list[str]) -> dict[str, str]:
+    """'DIR=LABEL' or 'DIR' (label: the folder's name) → {label: DIR}; labels must be unique."""
+    out = {}
+    for spec in specs:
+        folder, _, label = spec.partition("=")
+        label = label or os.path.basename(os.path.normpath(folder))
+        if label in out:
+            raise ValueError(f"label {label!r} given twice")
+        out[label] = folder
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("out_stem", help="writes OUT_STEM.md and OUT_STEM.png")
+    ap.add_argument("folders", nargs="+", metavar="DIR[=LABEL]")
+    ap.add_argument("--title", default=None)
+    args = ap.parse_args()
+    folders = {label: load_folder(d) for label, d in parse_folder_args(args.folders).items()}
+    title = args.title or os.path.basename(os.path.dirname(os.path.abspath(args.out_stem)))
+    lines = [f"# {title}", ""] + summary_rows(folders)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out_stem)), exist_ok=True)
+    with open(args.out_stem + ".md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    plot(folders, args.out_stem + ".png", title)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""The result tables: steps to 0.9, medians with unreached seeds, the side-by-side comparison."""
+
+import csv
+import json
+import os
+
+import numpy as np
+import pytest
+
+from experiments import compare, report
+
+
+def _write_csv(path, steps, success, dist=None):
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "eval/success_rate", "train/goal_to_final"])
+        for i, (s, p) in enumerate(zip(steps, success)):
+            w.writerow([s, p, "" if dist is None else dist[i]])
+
+
+def test_median_steps_counts_unreached_seeds_as_beyond_the_budget():
+    assert report.median_steps([30, 10, 20]) == 20
+    assert report.median_steps([30, None, 10, None, 20]) == 30  # sorted: 10 20 30 inf inf
+    assert report.median_steps([10, None, None]) == np.inf
+    assert report.median_steps([10, 20, None, None]) == np.inf  # (20 + inf) / 2
+    assert np.isnan(report.median_steps([]))
+
+
+def test_report_write_tables_a_sweep(tmp_path):
+    sweep = tmp_path / "sweep"
+    for m, succ in (("000_a", [0.0, 0.5, 0.9, 1.0]), ("001_b", [0.0, 0.2, 0.3, 0.8])):
+        os.makedirs(sweep / m)
+        (sweep / m / "config.json").write_text(json.dumps({"env": "PointUMaze"}))
+        with open(sweep / m / "metrics.jsonl", "w") as f:
+            for i, p in enumerate(succ):
+                f.write(json.dumps({"env_steps": 1000 * (i + 1), "wall_s": 1.0 + i,
+                                    "train/goal_to_final": 5.0 - i,
+                                    "goals": [[1.0 * i, 0.0], [2.0, 1.0 * i]]}) + "\n")
+                f.write(json.dumps({"env_steps": 1000 * (i + 1), "wall_s": 1.5 + i,
+                                    "eval/success_rate": p}) + "\n")
+    table = report.write(str(sweep), str(tmp_path / "out"), "t")
+    assert [t["steps_to_0.9"] for t in table] == [3000, None]
+    assert [t["final_success"] for t in table] == [1.0, 0.8]
+    with open(tmp_path / "out" / "000_a.csv") as f:
+        rows = list(csv.DictReader(f))
+    # each eval row carries the latest training metric logged before it
+    assert [float(r["train/goal_to_final"]) for r in rows] == [5.0, 4.0, 3.0, 2.0]
+    assert (tmp_path / "out" / "curriculum.png").stat().st_size > 10_000
+    text = (tmp_path / "out" / "summary.md").read_text()
+    assert "Seeds reaching 0.9: 1 / 2" in text and "not reached by half the seeds" in text
+
+
+def test_compare_table_and_figure(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    os.makedirs(a)
+    os.makedirs(b)
+    steps = [0, 2000, 4000, 6000]
+    _write_csv(a / "s0.csv", steps, [0, 0.3, 0.9, 1.0], [8, 6, 4, 2])
+    _write_csv(a / "s1.csv", steps, [0, 0.9, 1.0, 1.0], [8, 5, 3, 1])
+    _write_csv(a / "s2.csv", steps, [0, 0.1, 0.2, 0.95], [8, 7, 6, 5])
+    _write_csv(b / "s0.csv", steps[:3], [0, 0, 0])  # ran shorter, no curriculum distance
+    _write_csv(b / "s1.csv", steps[:3], [0, 0.9, 0.4])
+    folders = {label: compare.load_folder(d)
+               for label, d in compare.parse_folder_args([f"{a}=A", str(b)]).items()}
+    assert list(folders) == ["A", "b"]
+    lines = compare.summary_rows(folders)
+    assert lines[2] == ("| A | 3 / 3 | 4.0k, 2.0k, 6.0k | 4.0k | 1.0, 1.0, 0.9 | 6,000 |")
+    assert lines[3] == "| b | 1 / 2 | —, 2.0k | — | 0.0, 0.4 | 4,000 |"
+    x, mean, se = compare.mean_se(folders["A"], "train/goal_to_final")
+    np.testing.assert_array_equal(x, steps)
+    y = np.array([[8, 6, 4, 2], [8, 5, 3, 1], [8, 7, 6, 5]], float)
+    np.testing.assert_allclose(mean, y.mean(0))
+    np.testing.assert_allclose(se, y.std(0) / np.sqrt(3))
+    _, mean_b, _ = compare.mean_se(folders["b"], "train/goal_to_final")
+    assert np.all(np.isnan(mean_b))
+    compare.plot(folders, str(tmp_path / "cmp.png"), "t")
+    assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_compare_rejects_bad_folders(tmp_path):
+    os.makedirs(tmp_path / "empty")
+    with pytest.raises(ValueError, match="no per-seed CSV"):
+        compare.load_folder(str(tmp_path / "empty"))
+    os.makedirs(tmp_path / "bad")
+    with open(tmp_path / "bad" / "s0.csv", "w") as f:
+        f.write("env_steps,x\n1,2\n")
+    with pytest.raises(ValueError, match="eval/success_rate"):
+        compare.load_folder(str(tmp_path / "bad"))
+    with pytest.raises(ValueError, match="given twice"):
+        compare.parse_folder_args(["x/a=A", "y/b=A"])
+    os.makedirs(tmp_path / "skew")
+    _write_csv(tmp_path / "skew" / "s0.csv", [0, 2000], [0, 1])
+    _write_csv(tmp_path / "skew" / "s1.csv", [0, 3000], [0, 1])
+    with pytest.raises(ValueError, match="share their evaluation steps"):
+        compare.mean_se(compare.load_folder(str(tmp_path / "skew")), "eval/success_rate")
