@@ -54,8 +54,8 @@ def first_reach(seed: dict[str, np.ndarray], level: float = 0.9) -> int | None:
 
 def summary_rows(folders: dict[str, list[dict]]) -> list[str]:
     """The markdown table, one row per folder (label → seeds)."""
-    lines = ["| curriculum | seeds ≥ 0.9 | steps to 0.9, each seed | median | final success, each seed "
-             "| env steps run |", "|---|---|---|---|---|---|"]
+    lines = ["| curriculum | seeds ≥ 0.9 | steps to 0.9, each seed | median "
+             "| final success, each seed | env steps run |", "|---|---|---|---|---|---|"]
     for label, seeds in folders.items():
         steps = [first_reach(s) for s in seeds]
         med = median_steps(steps)
@@ -92,7 +92,7 @@ def plot(folders: dict[str, list[dict]], path: str, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    for (key, name), ax in zip(PANELS, axes):
+    for (key, name), ax in zip(PANELS, axes, strict=True):
         for label, seeds in folders.items():
             x, mean, se = mean_se(seeds, key)
             if np.all(np.isnan(mean)):

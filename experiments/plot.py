@@ -89,7 +89,7 @@ def curriculum_panels(run_dirs: list[str], maps: dict, path: str, title: str,
     n = len(run_dirs)
     fig, axes = plt.subplots(1, n, figsize=(3.3 * n + 0.8, 3.6), squeeze=False)
     sc = None
-    for ax, run_dir in zip(axes[0], run_dirs):
+    for ax, run_dir in zip(axes[0], run_dirs, strict=True):
         goals = [(r["env_steps"], np.asarray(r["goals"]))
                  for r in load_records(run_dir) if "goals" in r][::every]
         _walls(ax, maps)

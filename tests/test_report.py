@@ -14,7 +14,7 @@ def _write_csv(path, steps, success, dist=None):
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["env_steps", "eval/success_rate", "train/goal_to_final"])
-        for i, (s, p) in enumerate(zip(steps, success)):
+        for i, (s, p) in enumerate(zip(steps, success, strict=True)):
             w.writerow([s, p, "" if dist is None else dist[i]])
 
 
