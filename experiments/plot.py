@@ -102,7 +102,7 @@ def curriculum_panels(run_dirs: list[str], maps: dict, path: str, title: str,
         ax.tick_params(labelsize=7)
     if sc is not None:
         fig.colorbar(sc, ax=list(axes[0]), label="env steps", shrink=0.85)
-    fig.suptitle(title, fontsize=10)
+    fig.suptitle(title, fontsize=10, y=1.04)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
 
