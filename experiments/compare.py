@@ -21,10 +21,7 @@ import warnings
 
 import numpy as np
 
-from experiments.report import median_steps
-
-PANELS = (("eval/success_rate", "eval success rate"),
-          ("train/goal_to_final", "curriculum goal to final goal"))
+from experiments.report import PANELS, finish_panels, median_steps
 
 
 def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
@@ -92,21 +89,14 @@ def plot(folders: dict[str, list[dict]], path: str, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    for (key, name), ax in zip(PANELS, axes, strict=True):
+    for (key, _), ax in zip(PANELS, axes, strict=True):
         for label, seeds in folders.items():
             x, mean, se = mean_se(seeds, key)
             if np.all(np.isnan(mean)):
                 continue
             (line,) = ax.plot(x, mean, lw=1.8, label=f"{label} (n={len(seeds)})")
             ax.fill_between(x, mean - se, mean + se, color=line.get_color(), alpha=0.18)
-        ax.set(xlabel="env steps", ylabel=name)
-        ax.grid(alpha=0.3)
-    axes[0].set_ylim(-0.05, 1.05)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    finish_panels(fig, axes, path, title)
 
 
 def parse_folder_args(specs: list[str]) -> dict[str, str]:

@@ -32,6 +32,10 @@ COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/
            "sac/pos_post", "sac/pos_relabelled", "sac/alpha", "sac/entropy", "f/stat_max",
            "f/stat_std", "f/wasserstein")
 
+# The two panels of every curve figure: column, axis label.
+PANELS = (("eval/success_rate", "eval success rate"),
+          ("train/goal_to_final", "curriculum goal to final goal"))
+
 
 def member_rows(run_dir: str) -> list[dict]:
     """One row per evaluation; each training metric from the latest round that logged it."""
@@ -116,8 +120,7 @@ def _plot(curves: dict, path: str, label: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     n = min(len(r) for r in curves.values())
     x = np.array([r["env_steps"] for r in next(iter(curves.values()))[:n]], float)
-    for ax, key, name in ((axes[0], "eval/success_rate", "eval success rate"),
-                          (axes[1], "train/goal_to_final", "curriculum goal to final goal")):
+    for ax, (key, _) in zip(axes, PANELS, strict=True):
         y = np.array([[float(r[key]) if r[key] != "" else np.nan for r in rows[:n]]
                       for rows in curves.values()])
         mean = np.nanmean(y, 0)
@@ -126,13 +129,21 @@ def _plot(curves: dict, path: str, label: str) -> None:
             ax.plot(x, row, lw=0.6, alpha=0.35)
         ax.plot(x, mean, lw=2, color="k", label=f"mean ± s.e. (n={len(y)})")
         ax.fill_between(x, mean - se, mean + se, color="k", alpha=0.15)
+    finish_panels(fig, axes, path, label)
+
+
+def finish_panels(fig, axes, path: str, title: str) -> None:
+    """Labels, grid and the success axis' range of the two PANELS; saves and closes."""
+    for ax, (_, name) in zip(axes, PANELS, strict=True):
         ax.set(xlabel="env steps", ylabel=name)
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-0.05, 1.05)
     axes[0].legend(fontsize=8)
-    fig.suptitle(label, fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    import matplotlib.pyplot as plt  # the caller chose the backend
+
     plt.close(fig)
 
 
