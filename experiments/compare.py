@@ -21,7 +21,7 @@ import warnings
 
 import numpy as np
 
-from experiments.report import PANELS, finish_panels, median_steps
+from experiments.report import PANELS, finish_panels, median_steps, steps_to
 
 
 def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
@@ -43,18 +43,12 @@ def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
     return seeds
 
 
-def first_reach(seed: dict[str, np.ndarray], level: float = 0.9) -> int | None:
-    """Env steps of the first evaluation with success ≥ level, None if none."""
-    hit = np.flatnonzero(seed["eval/success_rate"] >= level)
-    return int(seed["env_steps"][hit[0]]) if hit.size else None
-
-
 def summary_rows(folders: dict[str, list[dict]]) -> list[str]:
     """The markdown table, one row per folder (label → seeds)."""
     lines = ["| curriculum | seeds ≥ 0.9 | steps to 0.9, each seed | median "
              "| final success, each seed | env steps run |", "|---|---|---|---|---|---|"]
     for label, seeds in folders.items():
-        steps = [first_reach(s) for s in seeds]
+        steps = [steps_to(s["env_steps"], s["eval/success_rate"]) for s in seeds]
         med = median_steps(steps)
         reached = sum(s is not None for s in steps)
         lines.append(

@@ -41,13 +41,11 @@ def compute_maps(program, state, n: int = 64) -> dict:
     from outpace_jax import potential
 
     env = program.env
-    low, high = np.asarray(env.goal_low), np.asarray(env.goal_high)
-    xx, yy, pts = _grid(low, high, n)
-    final = np.asarray(env.final_goal)
-    q = np.tile(final, (pts.shape[0], 1))
-    q[:, :2] = pts
+    base = _free_grid(env, n)
+    xx = base["xx"]
+    q = np.tile(base["final_goal"], (xx.size, 1))
+    q[:, 0], q[:, 1] = xx.ravel(), base["yy"].ravel()
     q = jnp.asarray(q)
-    free = np.asarray(env.is_free(q[:, :2])) if hasattr(env, "is_free") else np.ones(len(q), bool)
 
     @jax.jit
     def maps(state, q):
@@ -57,23 +55,37 @@ def compute_maps(program, state, n: int = 64) -> dict:
         return p, f
 
     p, f = maps(state, q)
-    return {"xx": xx, "yy": yy, "p": np.asarray(p).reshape(xx.shape),
-            "f": np.asarray(f).reshape(xx.shape), "free": free.reshape(xx.shape),
-            "final_goal": final, "low": low, "high": high}
+    return {**base, "p": np.asarray(p).reshape(xx.shape), "f": np.asarray(f).reshape(xx.shape)}
 
 
-def env_map(env_name: str, env_options: tuple[str, ...] = (), n: int = 128) -> dict:
-    """The env's free space over its first two goal coordinates (walls for the mazes, all free
-    on the Sawyer table), its goal bounds and final goal: what `compute_maps` gives without a
-    trained state, for drawing a curriculum from its logs alone."""
-    import envs_mjx
-
-    env = envs_mjx.make(env_name, **envs_mjx.base.parse_options(env_options))
+def _free_grid(env, n: int) -> dict:
+    """An n × n grid over the env's first two goal coordinates, where it is free (walls for the
+    mazes, all free on the Sawyer table), its goal bounds and final goal."""
     low, high = np.asarray(env.goal_low), np.asarray(env.goal_high)
     xx, yy, pts = _grid(low, high, n)
     free = np.asarray(env.is_free(pts)) if hasattr(env, "is_free") else np.ones(len(pts), bool)
     return {"xx": xx, "yy": yy, "free": free.reshape(xx.shape),
             "final_goal": np.asarray(env.final_goal), "low": low, "high": high}
+
+
+def env_map(env_name: str, env_options: tuple[str, ...] = (), n: int = 128) -> dict:
+    """`_free_grid` of the named env: the map `compute_maps` draws on, without a trained state,
+    for drawing a curriculum from its logs alone."""
+    import envs_mjx
+
+    return _free_grid(envs_mjx.make(env_name, **envs_mjx.base.parse_options(env_options)), n)
+
+
+def logged_goals(records: list[dict]) -> list[tuple[int, np.ndarray]]:
+    """(env steps, training goals [K, G]) of every round that logged its goals."""
+    return [(r["env_steps"], np.asarray(r["goals"])) for r in records if "goals" in r]
+
+
+def _scatter_goals(ax, goals: list[tuple[int, np.ndarray]], **kw):
+    """The goals' first two coordinates, coloured by the env steps they were proposed at."""
+    steps = np.concatenate([np.full(len(g), s) for s, g in goals])
+    pts = np.concatenate([g for _, g in goals])
+    return ax.scatter(pts[:, 0], pts[:, 1], c=steps, cmap="viridis", **kw)
 
 
 def _walls(ax, maps):
@@ -82,23 +94,20 @@ def _walls(ax, maps):
     ax.set(xlim=(maps["low"][0], maps["high"][0]), ylim=(maps["low"][1], maps["high"][1]))
 
 
-def curriculum_panels(run_dirs: list[str], maps: dict, path: str, title: str,
-                      every: int = 1) -> None:
-    """Paper Fig. 3 for a sweep: one panel per member, its training goals (every `every`-th
-    logged round) on the map, coloured by env steps, with the final goal."""
-    n = len(run_dirs)
+def curriculum_panels(goals: dict[str, list[tuple[int, np.ndarray]]], maps: dict, path: str,
+                      title: str, every: int = 1) -> None:
+    """Paper Fig. 3 for a sweep: one panel per member (name → its `logged_goals`), the training
+    goals of every `every`-th logged round on the map, coloured by env steps, with the final
+    goal."""
+    n = len(goals)
     fig, axes = plt.subplots(1, n, figsize=(3.3 * n + 0.8, 3.6), squeeze=False)
     sc = None
-    for ax, run_dir in zip(axes[0], run_dirs, strict=True):
-        goals = [(r["env_steps"], np.asarray(r["goals"]))
-                 for r in load_records(run_dir) if "goals" in r][::every]
+    for ax, (name, member_goals) in zip(axes[0], goals.items(), strict=True):
         _walls(ax, maps)
-        if goals:
-            steps = np.concatenate([np.full(len(g), s) for s, g in goals])
-            pts = np.concatenate([g for _, g in goals])
-            sc = ax.scatter(pts[:, 0], pts[:, 1], c=steps, s=3, cmap="viridis", alpha=0.6)
+        if member_goals:
+            sc = _scatter_goals(ax, member_goals[::every], s=3, alpha=0.6)
         ax.plot(*maps["final_goal"][:2], "r*", ms=12)
-        ax.set(title=os.path.basename(os.path.normpath(run_dir)), aspect="equal")
+        ax.set(title=name, aspect="equal")
         ax.tick_params(labelsize=7)
     if sc is not None:
         fig.colorbar(sc, ax=list(axes[0]), label="env steps", shrink=0.85)
@@ -127,15 +136,13 @@ def redraw(run_dir: str) -> list[str]:
 
     maps_path = os.path.join(run_dir, "maps.npz")
     maps = dict(np.load(maps_path)) if os.path.exists(maps_path) else None
-    goals = [(r["env_steps"], np.asarray(r["goals"])) for r in records if "goals" in r]
+    goals = logged_goals(records)
     if goals:
         fig, ax = plt.subplots(figsize=(4.5, 4.5))
         if maps is not None:
             _walls(ax, maps)
             ax.plot(*maps["final_goal"][:2], "r*", ms=14, label="final goal")
-        steps = np.concatenate([np.full(len(g), s) for s, g in goals])
-        pts = np.concatenate([g for _, g in goals])
-        sc = ax.scatter(pts[:, 0], pts[:, 1], c=steps, s=6, cmap="viridis")
+        sc = _scatter_goals(ax, goals, s=6)
         fig.colorbar(sc, ax=ax, label="env steps")
         ax.set(title="curriculum goals", aspect="equal")
         path = os.path.join(run_dir, "curriculum.png")

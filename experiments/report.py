@@ -23,7 +23,7 @@ import os
 
 import numpy as np
 
-from experiments.plot import curriculum_panels, env_map, load_records
+from experiments.plot import curriculum_panels, env_map, load_records, logged_goals
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
            "train/goal_to_final", "train/goal_to_final_min", "train/touched_final",
@@ -37,10 +37,11 @@ PANELS = (("eval/success_rate", "eval success rate"),
           ("train/goal_to_final", "curriculum goal to final goal"))
 
 
-def member_rows(run_dir: str) -> list[dict]:
-    """One row per evaluation; each training metric from the latest round that logged it."""
+def member_rows(records: list[dict]) -> list[dict]:
+    """One row per evaluation of a member's `load_records`; each training metric from the
+    latest round that logged it."""
     rows, latest = [], {}
-    for rec in load_records(run_dir):
+    for rec in records:
         if rec.get("final"):
             continue
         latest.update({k: v for k, v in rec.items() if isinstance(v, int | float)})
@@ -49,10 +50,12 @@ def member_rows(run_dir: str) -> list[dict]:
     return rows
 
 
-def steps_to(rows: list[dict], level: float = 0.9) -> int | None:
-    for r in rows:
-        if r["eval/success_rate"] >= level:
-            return int(r["env_steps"])
+def steps_to(env_steps, success, level: float = 0.9) -> int | None:
+    """Env steps of the first evaluation (env_steps, success: same-length sequences) with
+    success ≥ level; None if none."""
+    for s, p in zip(env_steps, success, strict=True):
+        if p >= level:
+            return int(s)
     return None
 
 
@@ -76,8 +79,11 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
         raise ValueError(f"no member directories with metrics.jsonl under {sweep_dir!r}")
     table = []
     curves = {}
+    goals = {}
     for m in members:
-        rows = member_rows(os.path.join(sweep_dir, m))
+        records = load_records(os.path.join(sweep_dir, m))
+        goals[m] = logged_goals(records)
+        rows = member_rows(records)
         if not rows:
             continue
         with open(os.path.join(out, f"{m}.csv"), "w", newline="") as f:
@@ -85,7 +91,8 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
             w.writeheader()
             w.writerows(rows)
         curves[m] = rows
-        table.append({"member": m, "steps_to_0.9": steps_to(rows),
+        table.append({"member": m, "steps_to_0.9": steps_to(
+                          [r["env_steps"] for r in rows], [r["eval/success_rate"] for r in rows]),
                       "final_success": rows[-1]["eval/success_rate"],
                       "env_steps": int(rows[-1]["env_steps"]),
                       "wall_s": round(float(rows[-1]["wall_s"]), 1)})
@@ -104,10 +111,9 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
     with open(os.path.join(sweep_dir, members[0], "config.json")) as f:
         config = json.load(f)
     # The goals are logged once per round: thin them to ≈ 300 rounds per panel.
-    rounds = sum(1 for r in load_records(os.path.join(sweep_dir, members[0])) if "goals" in r)
-    curriculum_panels([os.path.join(sweep_dir, m) for m in members],
-                      env_map(config["env"], tuple(config.get("env_options", ()))),
-                      os.path.join(out, "curriculum.png"), label, every=max(1, rounds // 300))
+    curriculum_panels(goals, env_map(config["env"], tuple(config.get("env_options", ()))),
+                      os.path.join(out, "curriculum.png"), label,
+                      every=max(1, len(goals[members[0]]) // 300))
     return table
 
 
