@@ -17,11 +17,10 @@ from __future__ import annotations
 import argparse
 import csv
 import os
-import warnings
 
 import numpy as np
 
-from experiments.report import PANELS, finish_panels, median_steps, steps_to
+from experiments.report import PANELS, finish_panels, mean_se, median_steps, steps_to
 
 
 def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
@@ -60,7 +59,7 @@ def summary_rows(folders: dict[str, list[dict]]) -> list[str]:
     return lines
 
 
-def mean_se(seeds: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def seed_curves(seeds: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """x, mean and standard error over seeds of column `key`, on the evaluations all seeds ran
     (the seeds of one sweep share their evaluation steps)."""
     n = min(len(s["env_steps"]) for s in seeds)
@@ -69,11 +68,7 @@ def mean_se(seeds: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np.nda
         if not np.array_equal(s["env_steps"][:n], x):
             raise ValueError("the seeds of one folder must share their evaluation steps")
     y = np.stack([s.get(key, np.full(len(s["env_steps"]), np.nan))[:n] for s in seeds])
-    with warnings.catch_warnings():  # an all-nan column (`none` has no curriculum distance)
-        warnings.simplefilter("ignore", RuntimeWarning)
-        mean = np.nanmean(y, 0)
-        se = np.nanstd(y, 0) / np.sqrt(np.maximum(np.sum(np.isfinite(y), 0), 1))
-    return x, mean, se
+    return (x, *mean_se(y))
 
 
 def plot(folders: dict[str, list[dict]], path: str, title: str) -> None:
@@ -85,7 +80,7 @@ def plot(folders: dict[str, list[dict]], path: str, title: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     for (key, _), ax in zip(PANELS, axes, strict=True):
         for label, seeds in folders.items():
-            x, mean, se = mean_se(seeds, key)
+            x, mean, se = seed_curves(seeds, key)
             if np.all(np.isnan(mean)):
                 continue
             (line,) = ax.plot(x, mean, lw=1.8, label=f"{label} (n={len(seeds)})")

@@ -20,6 +20,7 @@ import argparse
 import csv
 import json
 import os
+import warnings
 
 import numpy as np
 
@@ -63,6 +64,16 @@ def median_steps(steps: list[int | None]) -> float:
     """Median over seeds of the steps to 0.9. A seed that never reached it counts as beyond its
     budget (+inf), so the median is inf when half the seeds or more never did; nan for none."""
     return float(np.median([np.inf if s is None else s for s in steps])) if steps else np.nan
+
+
+def mean_se(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard error of the mean (ddof 1) over seeds of y (seeds, evaluations), nan
+    entries left out (a column a curriculum does not log); nan where fewer than two seeds have a
+    value (the s.e.) or none (the mean)."""
+    n = np.isfinite(y).sum(0)
+    with warnings.catch_warnings():  # all-nan columns give nan, which is what is meant
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(y, 0), np.nanstd(y, 0, ddof=1) / np.sqrt(n)
 
 
 def member_dirs(sweep_dir: str) -> list[str]:
@@ -129,8 +140,7 @@ def _plot(curves: dict, path: str, label: str) -> None:
     for ax, (key, _) in zip(axes, PANELS, strict=True):
         y = np.array([[float(r[key]) if r[key] != "" else np.nan for r in rows[:n]]
                       for rows in curves.values()])
-        mean = np.nanmean(y, 0)
-        se = np.nanstd(y, 0) / np.sqrt(max(len(y), 1))
+        mean, se = mean_se(y)
         for row in y:
             ax.plot(x, row, lw=0.6, alpha=0.35)
         ax.plot(x, mean, lw=2, color="k", label=f"mean ± s.e. (n={len(y)})")

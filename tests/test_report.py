@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from experiments import compare, report
 
@@ -66,15 +67,23 @@ def test_compare_table_and_figure(tmp_path):
     lines = compare.summary_rows(folders)
     assert lines[2] == ("| A | 3 / 3 | 4.0k, 2.0k, 6.0k | 4.0k | 1.0, 1.0, 0.9 | 6,000 |")
     assert lines[3] == "| b | 1 / 2 | —, 2.0k | — | 0.0, 0.4 | 4,000 |"
-    x, mean, se = compare.mean_se(folders["A"], "train/goal_to_final")
+    x, mean, se = compare.seed_curves(folders["A"], "train/goal_to_final")
     np.testing.assert_array_equal(x, steps)
     y = np.array([[8, 6, 4, 2], [8, 5, 3, 1], [8, 7, 6, 5]], float)
     np.testing.assert_allclose(mean, y.mean(0))
-    np.testing.assert_allclose(se, y.std(0) / np.sqrt(3))
-    _, mean_b, _ = compare.mean_se(folders["b"], "train/goal_to_final")
+    np.testing.assert_allclose(se, scipy.stats.sem(y, axis=0))
+    _, mean_b, _ = compare.seed_curves(folders["b"], "train/goal_to_final")
     assert np.all(np.isnan(mean_b))
     compare.plot(folders, str(tmp_path / "cmp.png"), "t")
     assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_mean_se_leaves_out_missing_values():
+    y = np.array([[1.0, 2.0, np.nan], [3.0, np.nan, np.nan], [5.0, 7.0, np.nan]])
+    mean, se = report.mean_se(y)
+    np.testing.assert_allclose(mean[:2], [3.0, 4.5])
+    np.testing.assert_allclose(se[:2], scipy.stats.sem(y[:, :2], axis=0, nan_policy="omit"))
+    assert np.isnan(mean[2]) and np.isnan(se[2])
 
 
 def test_compare_rejects_bad_folders(tmp_path):
@@ -92,4 +101,4 @@ def test_compare_rejects_bad_folders(tmp_path):
     _write_csv(tmp_path / "skew" / "s0.csv", [0, 2000], [0, 1])
     _write_csv(tmp_path / "skew" / "s1.csv", [0, 3000], [0, 1])
     with pytest.raises(ValueError, match="share their evaluation steps"):
-        compare.mean_se(compare.load_folder(str(tmp_path / "skew")), "eval/success_rate")
+        compare.seed_curves(compare.load_folder(str(tmp_path / "skew")), "eval/success_rate")
