@@ -120,7 +120,8 @@ class Logger:
     resume_step: continue the logs of a run resumed from its checkpoint at this many env steps.
     Rows past it (written after that checkpoint by a run that then died) and the end-of-run
     evaluation rows (`final`) are dropped first, so that the resumed run writes each env step
-    once."""
+    once. TensorBoard's event files cannot be cut: the resumed writer marks the restart instead
+    (`purge_step`), and TensorBoard hides the older events from there on."""
 
     def __init__(self, run_dir: str, resume_step: int | None = None):
         from tensorboardX import SummaryWriter
@@ -134,7 +135,11 @@ class Logger:
         mode = "a" if resume else "w"
         self.jsonl = open(jsonl_path, mode)
         self.csv = open(self.csv_path, mode)
-        self.tb = SummaryWriter(os.path.join(run_dir, "tb"))
+        # The event file's name holds the second it was opened in; the suffix keeps a resume
+        # within that second from overwriting the earlier file.
+        self.tb = SummaryWriter(os.path.join(run_dir, "tb"),
+                                purge_step=resume_step + 1 if resume else None,
+                                filename_suffix=f".from{resume_step}" if resume else "")
 
     def write(self, record: dict) -> None:
         self.jsonl.write(json.dumps(record) + "\n")

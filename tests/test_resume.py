@@ -182,6 +182,26 @@ def test_logger_resume_drops_rows_past_the_checkpoint(tmp_path):
     with open(os.path.join(d, "metrics.csv")) as f:
         assert f.read().splitlines() == ["a,env_steps", "1.0,100", "2.0,200", "3.0,300",
                                          "40.0,400"]
+    # TensorBoard: the resumed run's event file starts with a restart mark at 301, which makes
+    # TensorBoard drop the dead run's events at 400 and 500 (read here from the raw records).
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+
+    def events(path):
+        with open(path, "rb") as f:
+            data = f.read()
+        out, i = [], 0
+        while i < len(data):  # TFRecord: length (u64), its crc (u32), payload, its crc (u32)
+            n = int.from_bytes(data[i:i + 8], "little")
+            out.append(Event.FromString(data[i + 12:i + 12 + n]))
+            i += 16 + n
+        return out
+
+    tb = os.path.join(d, "tb")
+    first, second = (events(os.path.join(tb, n)) for n in sorted(os.listdir(tb)))
+    assert sorted({e.step for e in first if e.HasField("summary")}) == [100, 200, 300, 400, 500]
+    mark = [e for e in second if e.HasField("session_log")]
+    assert [(e.step, e.session_log.status) for e in mark] == [(301, SessionLog.START)]
+    assert [e.step for e in second if e.HasField("summary")] == [400]
 
 
 @pytest.mark.slow
