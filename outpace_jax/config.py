@@ -248,12 +248,15 @@ class TrainConfig:
     hgg_L: float = 5.0  # HGG's L, the value term's divisor
     # CURROT (Klink et al. 2022): particles of the goal distribution, the performance threshold
     # δ (its maze experiment's DELTA = 0.8, there on the episode's success return, here on the
-    # success rate) and the per-update trust region ε in
-    # goal units. None: ε = 1.5 / 18 of the mean goal-box width (its maze's METRIC_EPS 1.5 on
-    # an 18-unit context box; 1.0 on the U maze's 12 units).
+    # success rate), the per-update trust region ε in goal units (the farthest a particle moves;
+    # None: √1.5 / 18 of the mean goal-box width: its maze bounds the squared W2 step by
+    # METRIC_EPS 1.5 on an 18-unit context box; 0.816 on the U maze's 12 units) and the target
+    # the particles are transported toward: "outcomes" (G+) or "uniform" (the free goal space,
+    # CURROT's own maze target).
     currot_particles: int = 100  # CURROT: particles of the goal distribution
     currot_delta: float = 0.8  # CURROT: performance threshold δ (success rate)
     currot_epsilon: float | None = None  # CURROT: trust region ε, goal units (None: above)
+    currot_target: Literal["outcomes", "uniform"] = "outcomes"  # CURROT: the target distribution
     # VDS (Zhang, Abbeel, Pinto 2020). The OUTPACE appendix runs it with the defaults of the CURROT
     # code (github.com/psclklnk/currot, its VDS teacher as the maze experiment sets it up: VDS_NQ 5,
     # VDS_LR 5e-4, the teacher's own defaults otherwise); the defaults here are CURROT's, the VDS

@@ -25,6 +25,7 @@ EXPECTED_LITERALS = {
     "matcher": ("auction", "sinkhorn", "hungarian", "scipy"),
     "curriculum": ("outpace", "none", "uniform", "hgg", "currot", "vds", "alpgmm", "goalgan",
                    "plr"),
+    "currot_target": ("outcomes", "uniform"),
     "vds_activation": ("tanh", "relu"),
     "alpgmm_competence": ("return", "success"),
     "goalgan_pretrain": ("uniform", "start"),

@@ -126,11 +126,11 @@ def base_states():
     return out
 
 
-def with_curriculum(state, name, seed=0, reward=None):
+def with_curriculum(state, name, seed=0, reward=None, **config):
     """(program, state): `state` with the curriculum `name`'s own init (same structure
     elsewhere: the curriculum only changes `curriculum_state` and `goals`); reward: the
-    config's `reward` (None: the curriculum's default)."""
-    prog = Program(dataclasses.replace(TINY, curriculum=name, reward=reward))
+    config's `reward` (None: the curriculum's default); config: more TrainConfig fields."""
+    prog = Program(dataclasses.replace(TINY, curriculum=name, reward=reward, **config))
     cs, goals = prog.curriculum.init(prog, jax.random.PRNGKey(100 + seed), state.goals)
     return prog, state.replace(curriculum_state=cs, goals=goals)
 
@@ -369,7 +369,7 @@ def _w2(a, b):
 def test_currot_moves_only_with_success(base_states, success):
     prog, state = with_curriculum(base_states[0], "currot")
     eps = currot.epsilon(prog)
-    assert eps == pytest.approx(1.0)  # 1.5 / 18 of the U maze's 12-unit box
+    assert eps == pytest.approx(np.sqrt(1.5) / 18 * 12)  # √1.5 / 18 of the U maze's 12 units
     propose = jax.jit(prog.propose)
     observe = jax.jit(lambda s, e: prog.curriculum.observe(prog, s, e))
     g_plus = np.asarray(state.outcomes)
@@ -401,7 +401,7 @@ def test_currot_moves_only_with_success(base_states, success):
 def test_currot_particle_moves_stop_where_success_stops():
     """Successes only up to x = 2 on a line toward targets at x = 10: particles at x = 0 go no
     farther than where the estimate stays ≥ δ; failing particles restart from the nearest
-    success."""
+    success and from there go nowhere of lower estimate."""
     N = 6
     xs = np.linspace(0.0, 2.0, 21)
     goal = np.stack([np.concatenate([xs, xs + 3.0]), np.zeros(42)], -1).astype(np.float32)
@@ -412,12 +412,138 @@ def test_currot_particle_moves_stop_where_success_stops():
                             valid=jnp.ones((42,), bool), ptr=jnp.zeros((), jnp.int32))
     targets = jnp.asarray(np.array([[10.0, 0.0]] * N, np.float32))
     lo, hi = np.array([-20.0, -20.0], np.float32), np.array([20.0, 20.0], np.float32)
-    new, m = currot.move_particles(jax.random.PRNGKey(0), cs, targets, 5.0, 0.6, lo, hi)
+    mu = lambda x: np.asarray(currot.success_estimate(  # noqa: E731
+        jnp.asarray(x, jnp.float32), cs.goal, cs.success, cs.valid, 2.5))
+    for seed in range(3):
+        new, m = currot.move_particles(jax.random.PRNGKey(seed), cs, targets, 5.0, 0.6, lo, hi)
+        new = np.asarray(new)
+        assert np.all(mu(new[:5]) >= 0.6), new
+        assert np.all(new[:5, 0] > 1.0) and np.all(new[:5, 0] < 3.5), new
+        assert np.all(np.linalg.norm(new[:5], axis=-1) <= 5.0 + 1e-5)
+        # the failing particle (x = 4) restarts at the successful end (x = 2, μ < δ there) and
+        # moves only to a point of higher estimate (its own position is a candidate)
+        assert float(m["curriculum/restarted"]) == pytest.approx(1 / N)
+        assert new[5, 0] < 2.2 and mu(new[5:])[0] >= mu([[2.0, 0.0]])[0] - 1e-3, new
+
+
+def test_currot_search_candidates_are_ball_and_segment():
+    """The candidates: the particle itself, SEARCH_SAMPLES points uniform in the ball of radius
+    min(ε, distance), mirrored into the half-ball toward the target where asked (an independent
+    numpy reflection of the same draws), LINE_POINTS points on the segment."""
+    rng = np.random.default_rng(1)
+    N, G, eps = 64, 2, 0.8
+    p = rng.normal(size=(N, G)).astype(np.float32)
+    target = p + rng.normal(size=(N, G)).astype(np.float32) * 2.0
+    target[0] = p[0] + np.array([0.3, 0.0], np.float32)  # nearer than ε: r is the distance
+    key = jax.random.PRNGKey(3)
+    full = np.asarray(currot.search_candidates(key, jnp.asarray(p), jnp.asarray(target), eps,
+                                               jnp.zeros(N, bool)))
+    half = np.asarray(currot.search_candidates(key, jnp.asarray(p), jnp.asarray(target), eps,
+                                               jnp.ones(N, bool)))
+    S, L = currot.SEARCH_SAMPLES, currot.LINE_POINTS
+    assert full.shape == (N, 1 + S + L, G)
+    d = target - p
+    dist = np.linalg.norm(d, axis=-1)
+    r = np.minimum(dist, eps)
+    u = d / dist[:, None]
+    np.testing.assert_array_equal(full[:, 0], p)
+    np.testing.assert_allclose(full[:, 1 + S:], p[:, None] + r[:, None, None]
+                               * (np.arange(1, L + 1) / L)[None, :, None] * u[:, None],
+                               rtol=1e-5, atol=1e-5)
+    off = (full[:, 1:1 + S] - p[:, None]) / r[:, None, None]
+    assert np.all(np.linalg.norm(off, axis=-1) <= 1 + 1e-5)
+    # uniform in the 2-D unit ball: P(|x| ≤ 1/2) = 1/4 (binomial 4 s.e. over N·S draws)
+    inner = np.mean(np.linalg.norm(off, axis=-1) <= 0.5)
+    assert abs(inner - 0.25) < 4 * np.sqrt(0.25 * 0.75 / (N * S))
+    proj = np.sum(off * u[:, None], axis=-1)
+    assert 0.4 < np.mean(proj < 0) < 0.6  # the full ball: about half behind the particle
+    want = np.where((proj < 0)[..., None], off - 2 * proj[..., None] * u[:, None], off)
+    np.testing.assert_allclose((half[:, 1:1 + S] - p[:, None]) / r[:, None, None], want,
+                               rtol=1e-4, atol=1e-5)
+
+
+def test_currot_picks_nearest_feasible_candidate():
+    """move_particles' choice equals a naive loop over the same candidates: the one nearest the
+    target among μ ≥ δ (else the one of highest μ)."""
+    rng = np.random.default_rng(2)
+    B, N = 40, 8
+    goal = rng.uniform(-2, 2, size=(B, 2)).astype(np.float32)
+    succ = (goal[:, 0] < 0.5).astype(np.float32)  # success on the west side only
+    cs = currot.CurrotState(particles=jnp.asarray(rng.uniform(-1.5, 0.0, size=(N, 2)),
+                                                  jnp.float32),
+                            goal=jnp.asarray(goal), success=jnp.asarray(succ),
+                            valid=jnp.ones((B,), bool), ptr=jnp.zeros((), jnp.int32))
+    target = np.array([3.0, 0.0], np.float32)
+    targets = jnp.asarray(np.tile(target, (N, 1)))  # one target: the assignment is moot
+    lo, hi = np.full(2, -5.0, np.float32), np.full(2, 5.0, np.float32)
+    eps, delta = 1.0, 0.5
+    key = jax.random.PRNGKey(7)
+    new, m = currot.move_particles(key, cs, targets, eps, delta, lo, hi)
+    mu = lambda x: np.asarray(currot.success_estimate(  # noqa: E731
+        jnp.asarray(x, jnp.float32), cs.goal, cs.success, cs.valid, 0.5 * eps))
+    p = np.asarray(cs.particles)
+    feasible = mu(p) >= delta
+    assert float(m["curriculum/restarted"]) == pytest.approx(np.mean(~feasible))
+    assert feasible.sum() >= N // 2
+    _, k_search = jax.random.split(key)
+    cand = np.clip(np.asarray(currot.search_candidates(k_search, cs.particles, targets, eps,
+                                                       jnp.ones(N, bool))), lo, hi)
+    for i in np.flatnonzero(feasible):
+        best, best_d = None, np.inf
+        for c in cand[i]:
+            if mu(c[None])[0] >= delta and np.linalg.norm(c - target) < best_d:
+                best, best_d = c, np.linalg.norm(c - target)
+        np.testing.assert_allclose(np.asarray(new)[i], best, rtol=1e-6, atol=1e-6)
+        assert best_d < np.linalg.norm(p[i] - target)  # each particle gained ground
+
+
+def test_currot_half_ball_goes_around_an_oblique_wall():
+    """Success everywhere near the start except on the straight line east (a wall on the axis
+    from x = 0.3 on): the segment toward the target at x = 6 is blocked, the half-ball search
+    moves the particles off the axis, nearer the target than the segment gets."""
+    gx, gy = np.meshgrid(np.linspace(-1, 3, 41), np.linspace(-1.5, 1.5, 31))
+    goal = np.stack([gx.ravel(), gy.ravel()], -1).astype(np.float32)
+    succ = ~((goal[:, 0] > 0.3) & (np.abs(goal[:, 1]) < 0.4))
+    cs = currot.CurrotState(particles=jnp.zeros((4, 2)), goal=jnp.asarray(goal),
+                            success=jnp.asarray(succ, jnp.float32),
+                            valid=jnp.ones(goal.shape[:1], bool), ptr=jnp.zeros((), jnp.int32))
+    targets = jnp.asarray(np.tile(np.array([6.0, 0.0], np.float32), (4, 1)))
+    lo, hi = np.full(2, -5.0, np.float32), np.full(2, 5.0, np.float32)
+    new, _ = currot.move_particles(jax.random.PRNGKey(0), cs, targets, 1.5, 0.8, lo, hi)
     new = np.asarray(new)
-    mu = np.asarray(currot.success_estimate(jnp.asarray(new), cs.goal, cs.success, cs.valid,
-                                            2.5))
-    assert np.all(mu[:5] >= 0.6) and np.all(np.abs(new[:, 1]) < 0.1)
-    assert np.all(new[:5, 0] > 1.0) and np.all(new[:5, 0] < 3.5), new
-    # the failing particle (x = 4) restarts at the successful end (x ≤ 2) and goes no farther
-    assert 1.5 < new[5, 0] < 2.2, new
-    assert float(m["curriculum/restarted"]) == pytest.approx(1 / N)
+    mu = lambda x: np.asarray(currot.success_estimate(  # noqa: E731
+        jnp.asarray(x, jnp.float32), cs.goal, cs.success, cs.valid, 0.75))
+    line = np.stack([np.linspace(0, 1.5, 11), np.zeros(11)], -1).astype(np.float32)
+    segment_best = line[np.flatnonzero(mu(line) >= 0.8).max(), 0]  # where the segment stops
+    assert segment_best <= 0.45
+    assert np.all(mu(new) >= 0.8) and np.all(np.abs(new[:, 1]) > 0.3), new
+    gained = 6.0 - np.linalg.norm(new - [6.0, 0.0], axis=-1)
+    assert np.all(gained > segment_best + 0.3), new
+
+
+def test_currot_uniform_target_spreads_the_particles(base_states):
+    """currot_target="uniform": with every episode a success the particles spread toward the
+    free goal space (W2 to a uniform free sample shrinks), not toward G+."""
+    prog, state = with_curriculum(base_states[0], "currot", currot_target="uniform")
+    lo, hi = uniform.goal_box(prog)
+    ref = np.asarray(uniform.sample_free(jax.random.PRNGKey(5), 100, lo, hi,
+                                         uniform.free_test(prog.env)))
+    propose = jax.jit(prog.propose)
+    observe = jax.jit(lambda s, e: prog.curriculum.observe(prog, s, e))
+    parts = np.asarray(state.curriculum_state.particles)
+    spread0 = np.mean(np.std(parts, axis=0))
+    to_free = [_w2(parts, ref)]
+    for _ in range(4):
+        parts = state.curriculum_state.particles
+        ep = curricula.Episodes(goal=parts, success=jnp.ones(parts.shape[:1], bool),
+                                obs=jnp.zeros((parts.shape[0], prog.T + 1, prog.O)),
+                                ag=jnp.zeros((parts.shape[0], prog.T + 1, 2)),
+                                slot=jnp.full(parts.shape[:1], 8, jnp.int32),
+                                steps=jnp.full(parts.shape[:1], prog.T, jnp.int32))
+        state, _ = propose(observe(state, ep))
+        parts = np.asarray(state.curriculum_state.particles)
+        to_free.append(_w2(parts, ref))
+    assert all(b < a - 0.3 for a, b in zip(to_free, to_free[1:], strict=False)), to_free
+    # the particles fan out over the maze (G+ is a blob of the start's spread: toward it they
+    # would keep their spread)
+    assert np.mean(np.std(parts, axis=0)) > 2.5 * spread0, (spread0, np.std(parts, axis=0))
