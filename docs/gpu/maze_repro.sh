@@ -7,8 +7,9 @@
 # PointUMaze:paper:50000::--grid+reward_margin=0.3,1.0, which also name its directory); each
 # is one sweep program of SEEDS seeds (default 5) at the reference's update ratio (one SAC
 # update per env step, one episode per round), evaluated every 2,000 env steps on 10 episodes
-# at the final goal. The programs run side by side on the card (an equal share of 90% of its
-# memory each), time-boxed to what is left of END seconds (default 560). A program that runs
+# at the final goal. The programs run side by side, time-boxed to what is left of END seconds
+# (default 560): on a machine of several GPUs, program i on GPU i mod (number of GPUs), and the
+# programs that share a card an equal share of 90% of its memory each. A program that runs
 # out of time leaves a checkpoint in $WORK/<name> (default WORK=runs/maze_repro; <name> as
 # name() below) and the next invocation with the same WORK resumes it; finished ones are
 # skipped (DONE marker); compiled programs are cached in $WORK/jax_cache. EXTRA is passed on
@@ -42,24 +43,31 @@ for run in $RUNS; do
   [ -f "$WORK/$(name "$env" "$preset" "$cur" "$flags")/DONE" ] || todo+=("$run")
 done
 [ ${#todo[@]} -gt 0 ] || { echo "nothing left to run in $WORK"; exit 0; }
-FRAC=$(python3 -c "print(round(0.9 / ${#todo[@]}, 2))")
+# One GPU per program where there are several; the programs on one card share its memory.
+NGPU=$(nvidia-smi -L 2>/dev/null | grep -c "^GPU")
+PER_CARD=$(( (${#todo[@]} + (NGPU > 0 ? NGPU : 1) - 1) / (NGPU > 0 ? NGPU : 1) ))
+FRAC=$(python3 -c "print(round(0.9 / $PER_CARD, 2))")
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
 LIMIT=$((END - SECONDS - 70))
-echo "${#todo[@]} programs, sweep time limit ${LIMIT} s"
+echo "${#todo[@]} programs on $(( NGPU > 0 ? NGPU : 1 )) card(s), sweep time limit ${LIMIT} s"
 sync_out() {
   (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
     -o -name curves.png -o -name config.json -o -name hparams.json \) | tar -czf "$OUT/sw.tgz" -T -)
 }
+i=0
 for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur flags <<< "$run"
   n=$(name "$env" "$preset" "$cur" "$flags")
   dir="$WORK/$n"
+  gpu=""
+  [ "$NGPU" -gt 1 ] && gpu="CUDA_VISIBLE_DEVICES=$((i % NGPU))"
+  i=$((i + 1))
   if compgen -G "$dir/checkpoints/*" > /dev/null; then
     where="--resume $dir"
   else
     where="--out $dir"
   fi
-  (XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
+  (env $gpu XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
      --env "$env" --preset "$preset" --seeds "${SEEDS:-5}" --total-env-steps "$steps" \
      --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
      --curriculum "${cur:-outpace}" --checkpoint-every 100000000 --time-limit-s "$LIMIT" \
