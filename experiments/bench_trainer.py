@@ -65,6 +65,9 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
     for _ in range(2):
         state, _ = fns["collect_random"](state)
     state, _ = fns["cnml_epoch"](state)
+    # Wait for the set-up: dispatch is asynchronous, so otherwise the first piece's compile +
+    # first call time would include the set-up's meta-NML epoch.
+    state = jax.block_until_ready(state)
     pieces = {
         "propose": (fns["propose"], 1.0),
         "collect": (fns["collect"], 1.0),
