@@ -365,6 +365,16 @@ def _w2(a, b):
     return np.sqrt(c[r, j].mean())
 
 
+def _episodes_at(prog, goals, success):
+    """Synthetic episodes: one at each goal [E, G], all with the same success (bool)."""
+    E = goals.shape[0]
+    return curricula.Episodes(goal=goals, success=jnp.full((E,), success),
+                              obs=jnp.zeros((E, prog.T + 1, prog.O)),
+                              ag=jnp.zeros((E, prog.T + 1, 2)),
+                              slot=jnp.full((E,), 8, jnp.int32),
+                              steps=jnp.full((E,), prog.T, jnp.int32))
+
+
 @pytest.mark.parametrize("success", [1.0, 0.0])
 def test_currot_moves_only_with_success(base_states, success):
     prog, state = with_curriculum(base_states[0], "currot")
@@ -378,13 +388,8 @@ def test_currot_moves_only_with_success(base_states, success):
     for _ in range(4):
         # synthetic outcomes: an episode at each particle, all with the same success
         parts = state.curriculum_state.particles
-        ep = curricula.Episodes(goal=parts, success=jnp.full(parts.shape[:1], success > 0),
-                                obs=jnp.zeros((parts.shape[0], prog.T + 1, prog.O)),
-                                ag=jnp.zeros((parts.shape[0], prog.T + 1, 2)),
-                                slot=jnp.full(parts.shape[:1], 8, jnp.int32),
-                                steps=jnp.full(parts.shape[:1], prog.T, jnp.int32))
         before = np.asarray(parts)
-        state, m = propose(observe(state, ep))
+        state, m = propose(observe(state, _episodes_at(prog, parts, success > 0)))
         after = np.asarray(state.curriculum_state.particles)
         assert np.all(np.linalg.norm(after - before, axis=-1) <= eps + 1e-5)
         dists.append(_w2(after, g_plus))
@@ -534,13 +539,8 @@ def test_currot_uniform_target_spreads_the_particles(base_states):
     spread0 = np.mean(np.std(parts, axis=0))
     to_free = [_w2(parts, ref)]
     for _ in range(4):
-        parts = state.curriculum_state.particles
-        ep = curricula.Episodes(goal=parts, success=jnp.ones(parts.shape[:1], bool),
-                                obs=jnp.zeros((parts.shape[0], prog.T + 1, prog.O)),
-                                ag=jnp.zeros((parts.shape[0], prog.T + 1, 2)),
-                                slot=jnp.full(parts.shape[:1], 8, jnp.int32),
-                                steps=jnp.full(parts.shape[:1], prog.T, jnp.int32))
-        state, _ = propose(observe(state, ep))
+        state, _ = propose(observe(state, _episodes_at(prog, state.curriculum_state.particles,
+                                                        True)))
         parts = np.asarray(state.curriculum_state.particles)
         to_free.append(_w2(parts, ref))
     assert all(b < a - 0.3 for a, b in zip(to_free, to_free[1:], strict=False)), to_free

@@ -45,11 +45,12 @@ done
 [ ${#todo[@]} -gt 0 ] || { echo "nothing left to run in $WORK"; exit 0; }
 # One GPU per program where there are several; the programs on one card share its memory.
 NGPU=$(nvidia-smi -L 2>/dev/null | grep -c "^GPU")
-PER_CARD=$(( (${#todo[@]} + (NGPU > 0 ? NGPU : 1) - 1) / (NGPU > 0 ? NGPU : 1) ))
+CARDS=$(( NGPU > 0 ? NGPU : 1 ))  # no nvidia-smi (a CPU dry run): one device
+PER_CARD=$(( (${#todo[@]} + CARDS - 1) / CARDS ))
 FRAC=$(python3 -c "print(round(0.9 / $PER_CARD, 2))")
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
 LIMIT=$((END - SECONDS - 70))
-echo "${#todo[@]} programs on $(( NGPU > 0 ? NGPU : 1 )) card(s), sweep time limit ${LIMIT} s"
+echo "${#todo[@]} programs on $CARDS card(s), sweep time limit ${LIMIT} s"
 sync_out() {
   (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
     -o -name curves.png -o -name config.json -o -name hparams.json \) | tar -czf "$OUT/sw.tgz" -T -)
@@ -60,7 +61,7 @@ for run in "${todo[@]}"; do
   n=$(name "$env" "$preset" "$cur" "$flags")
   dir="$WORK/$n"
   gpu=""
-  [ "$NGPU" -gt 1 ] && gpu="CUDA_VISIBLE_DEVICES=$((i % NGPU))"
+  [ "$CARDS" -gt 1 ] && gpu="CUDA_VISIBLE_DEVICES=$((i % CARDS))"
   i=$((i + 1))
   if compgen -G "$dir/checkpoints/*" > /dev/null; then
     where="--resume $dir"
