@@ -11,9 +11,10 @@ S > 1), fills the buffers with two random-action rounds and one meta-NML epoch, 
 piece of a round — propose, collect (E·T env steps), `sac_updates(n)` with n = utd·E·T, one
 f_φ block, one meta-NML epoch, evaluation — as the best of `--repeats` calls after a warm-up
 call (compile time reported separately). The last columns project a whole run from the
-reference schedule: per round 1 proposal, 1 collect, n SAC updates, E·T/f_every f_φ blocks,
-E·T/cnml_every meta-NML epochs, E·T/eval_every evaluations. `--set FIELD=VALUE` overrides any
-TrainConfig field; `--profile DIR` traces one more call of each piece.
+reference schedule (`calls_per_round`): per round 1 / goal_every_rounds proposals, 1 collect,
+n SAC updates, E·T/f_every f_φ blocks, E·T/cnml_every meta-NML epochs, E·T/eval_every
+evaluations. `--set FIELD=VALUE` overrides any TrainConfig field; `--profile DIR` traces one
+more call of each piece.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import numpy as np
 
 from experiments import profile_trace
 from experiments.benchutil import int_list, overrides, write_csv
+from outpace_jax import curricula
 from outpace_jax.config import TrainConfig, cpu_smoke, resolve
 from outpace_jax.trainer import Program, Runner, horizon
 
@@ -45,6 +47,26 @@ def _timed(fn, state, repeats):
         jax.block_until_ready((state, out))
         best = min(best, time.perf_counter() - t0)
     return state, first, best
+
+
+def calls_per_round(config: TrainConfig) -> dict[str, float]:
+    """Calls of each piece per round once the seed steps are over, on the reference schedule
+    (`trainer.schedule`): a proposal every `goal_every_rounds` rounds (none for a curriculum
+    that does not propose), one collect and one SAC call, E·T/f_every f_φ blocks (where f_φ
+    trains), E·T/cnml_every meta-NML epochs (where meta-NML trains), E·T/eval_every
+    evaluations."""
+    config = resolve(config)
+    cur = curricula.get(config.curriculum)
+    per_round = config.num_envs * horizon(config)
+    return {
+        "propose": float(cur.proposes) / config.goal_every_rounds,
+        "collect": 1.0,
+        "sac": 1.0 if round(config.utd * per_round) else 0.0,
+        "f_phi": float(cur.learns_potential or config.reward == "potential")
+        * per_round / config.f_every,
+        "cnml_epoch": float(cur.learns_cnml) * per_round / config.cnml_every,
+        "evaluate": per_round / config.eval_every,
+    }
 
 
 def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None = None
@@ -68,13 +90,14 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
     # Wait for the set-up: dispatch is asynchronous, so otherwise the first piece's compile +
     # first call time would include the set-up's meta-NML epoch.
     state = jax.block_until_ready(state)
+    w = calls_per_round(cfg)
     pieces = {
-        "propose": (fns["propose"], 1.0),
-        "collect": (fns["collect"], 1.0),
-        f"sac x{n_sac}": (fns["sac"], 1.0 if n_sac else 0.0),
-        f"f_phi x{cfg.f_steps}": (fns["f_phi"], per_round / cfg.f_every),
-        "cnml epoch": (fns["cnml_epoch"], per_round / cfg.cnml_every),
-        "evaluate": (fns["evaluate"], per_round / cfg.eval_every),
+        "propose": (fns["propose"], w["propose"]),
+        "collect": (fns["collect"], w["collect"]),
+        f"sac x{n_sac}": (fns["sac"], w["sac"]),
+        f"f_phi x{cfg.f_steps}": (fns["f_phi"], w["f_phi"]),
+        "cnml epoch": (fns["cnml_epoch"], w["cnml_epoch"]),
+        "evaluate": (fns["evaluate"], w["evaluate"]),
     }
     rows = []
     for name, (fn, per) in pieces.items():
