@@ -105,6 +105,7 @@ __all__ = [
     "PEG_INIT",
     "REFERENCE_PHYSICS",
     "TASKS",
+    "TWO_SUBSTEPS",
     "SawyerPegConfig",
     "SawyerPegEnv",
     "build_mjcf",
@@ -197,6 +198,18 @@ class SawyerPegConfig:
 REFERENCE_PHYSICS: dict[str, Any] = dict(
     contacts="boxes", solver="Newton", solver_iterations=100, ls_iterations=50, eulerdamp=True
 )
+# The same 0.0125 s env step as 2 physics steps of 0.00625 s instead of 5 of 0.0025: for
+# training rollouts of one env per member, where each MJX step costs the same GPU latency
+# whatever the batch, so the env step costs 2 of them instead of 5. The pads' contact time
+# constant (solref 0.01) is then below MuJoCo's floor of 2·dt and acts as 0.0125 (slightly
+# softer pads). Measured in native MuJoCo on the scripted episodes against REFERENCE_PHYSICS
+# (tests/test_sawyer_peg.py): pegHead within 3.4 mm over pick&place and push episodes (the
+# default 5 substeps: 1.5 mm), the same first-success steps, end states within 0.1 mm, and the
+# wall pushes end within 6.4 mm (default: 5.0 mm); a pushed peg bobs up to 2.1 mm off the table
+# in MJX (default 0.6 mm). Random-action episodes move the peg past the curriculum pool's 0.02
+# threshold as often (31 / 1,000; default 30 / 1,000). Trainer: --env-options frame_skip=2
+# timestep=0.00625.
+TWO_SUBSTEPS: dict[str, Any] = dict(frame_skip=2, timestep=0.00625)
 
 
 def _f(*v: float) -> str:

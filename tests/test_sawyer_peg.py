@@ -18,7 +18,7 @@ import pytest
 
 import envs_mjx
 from envs_mjx import sawyer_peg
-from envs_mjx.sawyer_peg import REFERENCE_PHYSICS, SawyerPegConfig, SawyerPegEnv
+from envs_mjx.sawyer_peg import REFERENCE_PHYSICS, TWO_SUBSTEPS, SawyerPegConfig, SawyerPegEnv
 
 T = 200
 PP, PUSH, WALL, RANDOM = 0, 1, 2, 3
@@ -77,9 +77,22 @@ GOALS = np.stack(
 )
 
 
+# Every MJX test runs on the default physics and on the two-substep training option.
+PHYSICS = {"default": {}, "two_substeps": TWO_SUBSTEPS}
+# How far a peg pushed along the table may bob off its resting height. Measured over the wall
+# pushes (native MuJoCo / MJX): reference physics 0.6–0.9 mm, default 0.6 mm, two substeps
+# 1.2–1.5 mm / 2.1 mm.
+PEG_BOB = {"default": 2e-3, "two_substeps": 3e-3}
+
+
+@pytest.fixture(scope="module", params=list(PHYSICS))
+def physics(request) -> str:
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def env() -> SawyerPegEnv:
-    return envs_mjx.make("SawyerPegPickPlace")
+def env(physics) -> SawyerPegEnv:
+    return envs_mjx.make("SawyerPegPickPlace", **PHYSICS[physics])
 
 
 @pytest.fixture(scope="module")
@@ -134,17 +147,17 @@ def test_scripted_push_reaches_goal_on_the_table(batch):
         assert z.min() > 0.01 and z.max() < 0.02  # slid on the table all the way
 
 
-def test_push_from_behind_moves_the_peg_to_the_goal_y(batch):
+def test_push_from_behind_moves_the_peg_to_the_goal_y(batch, physics):
     _, (obs0, _, obs, _, _, qpos) = batch
     i = np.nonzero(MODES == WALL)[0][1]
     peg = qpos[i, :, 5:8]
     assert obs0[i, 5] - peg[-1, 1] > 0.3  # pushed 0.35–0.45 along −y …
     assert abs(peg[-1, 1] - GOAL_PUSH[1]) < 0.04  # … to the goal's y (momentum: ≈ 2 cm over)
     assert abs(peg[-1, 0] - (obs0[i, 4] + 0.1)) < 0.01  # pushing along y does not move x
-    assert np.all(np.abs(peg[:, 2] - 0.015) < 2e-3)  # stays on the table
+    assert np.all(np.abs(peg[:, 2] - 0.015) < PEG_BOB[physics])  # stays on the table
 
 
-def test_push_from_behind_stops_at_the_wall(batch):
+def test_push_from_behind_stops_at_the_wall(batch, physics):
     _, (obs0, _, obs, _, _, qpos) = batch
     i = np.nonzero(MODES == WALL)[0][0]
     peg = qpos[i, :, 5:8]
@@ -154,7 +167,7 @@ def test_push_from_behind_stops_at_the_wall(batch):
     assert peg[:, 1].min() > y_min - 8e-3
     assert peg[-1, 1] < y_min + 2e-3  # and the peg did get pushed all the way to it
     assert abs(peg[-1, 0] - (obs0[i, 4] + 0.1)) < 0.01  # pushing along y does not move x
-    assert np.all(np.abs(peg[:, 2] - 0.015) < 2e-3)  # stays on the table
+    assert np.all(np.abs(peg[:, 2] - 0.015) < PEG_BOB[physics])  # stays on the table
 
 
 def test_random_actions_keep_peg_on_table_inside_walls(batch):
@@ -278,10 +291,13 @@ def _native_episode(env: SawyerPegEnv, dxy, mode: int, goal: np.ndarray) -> np.n
     return np.asarray(heads)
 
 
-def test_fast_contacts_keep_reference_contact_outcomes():
-    """Native MuJoCo, fast scene vs the reference's contact geometry and default solver: the
-    scripted episodes succeed in both, first successes within a few steps, same end state."""
-    fast = SawyerPegEnv("SawyerPegPickPlace")
+@pytest.mark.parametrize("physics", list(PHYSICS))
+def test_fast_contacts_keep_reference_contact_outcomes(physics):
+    """Native MuJoCo, fast scene (default and two-substep physics) vs the reference's contact
+    geometry, default solver and 5 substeps: the scripted episodes succeed in both, first
+    successes within a step, pegHead within 5 mm all along the grasp and push episodes (measured:
+    1.5 mm default, 3.4 mm two substeps), same end state."""
+    fast = SawyerPegEnv("SawyerPegPickPlace", SawyerPegConfig(**PHYSICS[physics]))
     ref = SawyerPegEnv("SawyerPegPickPlace", SawyerPegConfig(**REFERENCE_PHYSICS))
     rng = np.random.default_rng(1)
     for mode, goal in ((PP, GOAL_PP), (PUSH, GOAL_PUSH), (WALL, GOAL_WALL)):
@@ -291,10 +307,11 @@ def test_fast_contacts_keep_reference_contact_outcomes():
             h_ref = _native_episode(ref, dxy, mode, goal)
             np.testing.assert_allclose(h_fast[-1], h_ref[-1], atol=0.01)
             if mode != WALL:
+                np.testing.assert_allclose(h_fast, h_ref, atol=5e-3)
                 s_fast = first_success(np.linalg.norm(h_fast - goal, axis=-1) <= 0.05)
                 s_ref = first_success(np.linalg.norm(h_ref - goal, axis=-1) <= 0.05)
                 assert s_fast is not None and s_ref is not None
-                assert abs(s_fast - s_ref) <= 3
+                assert abs(s_fast - s_ref) <= 1
 
 
 def test_config_is_frozen():
