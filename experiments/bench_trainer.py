@@ -30,7 +30,7 @@ import numpy as np
 from experiments import profile_trace
 from experiments.benchutil import int_list, overrides, write_csv
 from outpace_jax import curricula
-from outpace_jax.config import TrainConfig, cpu_smoke, resolve
+from outpace_jax.config import HParams, TrainConfig, cpu_smoke, resolve
 from outpace_jax.trainer import Program, Runner, horizon
 
 
@@ -69,38 +69,49 @@ def calls_per_round(config: TrainConfig) -> dict[str, float]:
     }
 
 
-def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None = None
-          ) -> list[dict]:
+def setup(config: TrainConfig, seeds: int) -> tuple[Program, Runner, jax.Array, HParams, int]:
+    """(program, runner, init keys, hparams, SAC updates per round) of the benchmarked run:
+    the Runner vmapped over `seeds` members when seeds > 1, every member at the default
+    hyperparameters."""
     program = Program(config)
-    cfg = program.config
     runner = Runner(program, batched=seeds > 1)
     hp = program.default_hparams()
     if seeds > 1:
-        keys = jax.random.split(jax.random.PRNGKey(cfg.seed), seeds)
+        keys = jax.random.split(jax.random.PRNGKey(program.config.seed), seeds)
         hp = jax.tree.map(lambda x: np.broadcast_to(x, (seeds,)), hp)
     else:
-        keys = jax.random.PRNGKey(cfg.seed)
-    state = runner.init(keys, hp)
-    per_round = cfg.num_envs * program.T
-    n_sac = int(round(cfg.utd * per_round))
-    fns = runner.pieces(n_sac, cfg.f_steps)
+        keys = jax.random.PRNGKey(program.config.seed)
+    n_sac = int(round(program.config.utd * program.config.num_envs * program.T))
+    return program, runner, keys, hp, n_sac
+
+
+def filled(fns: dict, state):
+    """The state the pieces are timed on: two random-action rounds and one meta-NML epoch
+    after init (buffers with data, a trained classifier)."""
     for _ in range(2):
         state, _ = fns["collect_random"](state)
     state, _ = fns["cnml_epoch"](state)
+    return state
+
+
+def row_names(n_sac: int, f_steps: int) -> dict[str, str]:
+    """Table row → key of `Runner.pieces` and of `calls_per_round`, in the order timed."""
+    return {"propose": "propose", "collect": "collect", f"sac x{n_sac}": "sac",
+            f"f_phi x{f_steps}": "f_phi", "cnml epoch": "cnml_epoch", "evaluate": "evaluate"}
+
+
+def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None = None
+          ) -> list[dict]:
+    program, runner, keys, hp, n_sac = setup(config, seeds)
+    cfg = program.config
+    fns = runner.pieces(n_sac, cfg.f_steps)
     # Wait for the set-up: dispatch is asynchronous, so otherwise the first piece's compile +
     # first call time would include the set-up's meta-NML epoch.
-    state = jax.block_until_ready(state)
+    state = jax.block_until_ready(filled(fns, runner.init(keys, hp)))
     w = calls_per_round(cfg)
-    pieces = {
-        "propose": (fns["propose"], w["propose"]),
-        "collect": (fns["collect"], w["collect"]),
-        f"sac x{n_sac}": (fns["sac"], w["sac"]),
-        f"f_phi x{cfg.f_steps}": (fns["f_phi"], w["f_phi"]),
-        "cnml epoch": (fns["cnml_epoch"], w["cnml_epoch"]),
-        "evaluate": (fns["evaluate"], w["evaluate"]),
-    }
     rows = []
-    for name, (fn, per) in pieces.items():
+    for name, key in row_names(n_sac, cfg.f_steps).items():
+        fn, per = fns[key], w[key]
         if per == 0.0:
             continue
         print(f"  {name} ...", flush=True)  # a time-limited run shows where it stopped
