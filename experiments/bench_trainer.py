@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(f"seeds={s}: {round_s * 1e3:.1f} ms per round of {per_round} env steps → "
               f"{args.steps:,} env steps in {run_s:.0f} s (+ ≈{compile_s:.0f} s compile); "
               f"{s * per_round / round_s:,.0f} member env steps/s\n", flush=True)
-        rows += [{**r, "device": dev, "env": config.env, "utd": config.utd} for r in got]
+        rows += [{**r, "device": dev, "env": config.env, "preset": config.preset,
+                  "utd": config.utd} for r in got]
     write_csv(args.csv, rows)
     return rows
 

@@ -606,12 +606,16 @@ def report(config: TrainConfig, rows: list[dict], times: dict | None, peak: floa
                     timed = False
                     line += f" {'-':>9} {'-':>8} {'-':>6}"
                 else:
-                    # Timings of another env, utd or schedule would give a meaningless rate.
-                    if t.get("env", config.env) != config.env or not math.isclose(
-                            t["per_round"], r["per_round"], rel_tol=1e-6):
+                    # Timings of another env, preset, utd or schedule would give a
+                    # meaningless rate (CSVs of older bench_trainer runs have no preset).
+                    if (t.get("env", config.env) != config.env
+                            or t.get("preset", config.preset) != config.preset
+                            or not math.isclose(t["per_round"], r["per_round"], rel_tol=1e-6)):
                         warnings.append(f"{r['piece']} (seeds {s}): the CSV's env "
-                                        f"{t.get('env')} / per_round {t['per_round']:.4g} "
-                                        f"differ from {config.env} / {r['per_round']:.4g}")
+                                        f"{t.get('env')} / preset {t.get('preset', '?')} / "
+                                        f"per_round {t['per_round']:.4g} differ from "
+                                        f"{config.env} / {config.preset} / "
+                                        f"{r['per_round']:.4g}")
                     rate = tflops(c.flops.total, t["call_ms"])
                     round_ms += t["call_ms"] * r["per_round"]
                     line += f" {t['call_ms']:>9.3f} {rate:>8.3f} {100 * rate / peak:>6.2f}"
