@@ -182,15 +182,16 @@ def _floating(aval) -> bool:
     return dtype is not None and jnp.issubdtype(dtype, jnp.inexact)
 
 
-def _sub_jaxprs(params: Mapping) -> list[jcore.Jaxpr]:
-    """The jaxprs among an equation's params (a callee, a custom rule's primal body …)."""
+def _sub_jaxprs(params: Mapping) -> list[tuple[jcore.Jaxpr, Sequence]]:
+    """(jaxpr, consts) of the jaxprs among an equation's params (a callee, a custom rule's
+    primal body …); consts are empty for an open jaxpr."""
     out = []
     for v in params.values():
         for s in (v if isinstance(v, (tuple, list)) else (v,)):
             if isinstance(s, jcore.ClosedJaxpr):
-                out.append(s.jaxpr)
+                out.append((s.jaxpr, s.consts))
             elif isinstance(s, jcore.Jaxpr):
-                out.append(s)
+                out.append((s, []))
     return out
 
 
@@ -313,7 +314,7 @@ class _Walker:
         subs = _sub_jaxprs(p)
         if subs:  # call-like: transparent, no loop of its own
             f = Flops()
-            for j, s in enumerate(subs):
+            for j, (s, _) in enumerate(subs):
                 f = f + self.jaxpr(s, m, key + (name, j), depth)
             return f
         return _leaf(eqn, self.unknown) * m
@@ -354,7 +355,7 @@ def _eqn_sites(eqn: jcore.JaxprEqn, k: tuple) -> list[tuple]:
             out += [k + ("branches", j), *_sites(b.jaxpr, k + ("branches", j))]
         return out
     out = []
-    for j, s in enumerate(_sub_jaxprs(p)):
+    for j, (s, _) in enumerate(_sub_jaxprs(p)):
         out += _sites(s, k + (name, j))
     return out
 
@@ -397,12 +398,10 @@ def _interpret(jaxpr: jcore.Jaxpr, consts: Sequence, args: Sequence, key: tuple,
         elif name == "scan":
             outs = _interpret_scan(eqn, inv, k, counts)
         else:  # call-like with a loop inside: evaluated inline, so its loops can count
-            subs = [s for s in p.values() if isinstance(s, (jcore.ClosedJaxpr, jcore.Jaxpr))]
-            if len(subs) != 1 or len(_sub_jaxprs(p)) != 1:
+            subs = _sub_jaxprs(p)
+            if len(subs) != 1:
                 raise NotImplementedError(f"{name} with loops inside ({_where(eqn)})")
-            s = subs[0]
-            body, body_consts = (s.jaxpr, s.consts) if isinstance(s, jcore.ClosedJaxpr) else (
-                s, [])
+            (body, body_consts), = subs
             outs = _interpret(body, body_consts, inv, k + (name, 0), counts)
         for v, x in zip(eqn.outvars, outs, strict=True):
             env[v] = x
