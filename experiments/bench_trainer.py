@@ -69,6 +69,18 @@ def calls_per_round(config: TrainConfig) -> dict[str, float]:
     }
 
 
+def bench_config(env: str, preset: str, utd: float | None, sets: dict, quick: bool,
+                 defaults: dict | None = None) -> TrainConfig:
+    """The benchmarked config: the preset's, then the script's `defaults`, then `--quick`'s
+    cpu_smoke sizes, then what the command line names explicitly (`--utd` unless None, every
+    `--set`), which wins over `--quick`'s sizes."""
+    config = TrainConfig(env=env, preset=preset, **(defaults or {}))
+    if quick:
+        config = cpu_smoke(config)
+    explicit = {**({} if utd is None else {"utd": utd}), **sets}
+    return resolve(dataclasses.replace(config, **explicit))
+
+
 def setup(config: TrainConfig, seeds: int) -> tuple[Program, Runner, jax.Array, HParams, int]:
     """(program, runner, init keys, hparams, SAC updates per round) of the benchmarked run:
     the Runner vmapped over `seeds` members when seeds > 1, every member at the default
@@ -129,7 +141,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--env", default="PointUMaze")
     p.add_argument("--preset", default="paper", choices=("paper", "official"))
     p.add_argument("--seeds", default="1,16", help="comma-separated member counts")
-    p.add_argument("--utd", type=float, default=1.0, help="SAC updates per env step")
+    p.add_argument("--utd", type=float, default=None,
+                   help="SAC updates per env step (default: 1; --quick's 0.25)")
     p.add_argument("--steps", type=int, default=500_000, help="env steps of the projected run")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--csv", default="build/bench_trainer.csv")
@@ -142,11 +155,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if not seed_list or min(seed_list) < 1 or args.repeats < 1:
         p.error("seeds and repeats must be >= 1")
     sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
-    config = TrainConfig(**{"env": args.env, "preset": args.preset, "utd": args.utd, **sets})
+    config = bench_config(args.env, args.preset, args.utd, sets, args.quick)
     if args.quick:
-        config = cpu_smoke(config)
         seed_list = [min(s, 2) for s in seed_list]
-    config = resolve(config)
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
     dev = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     head = (f"{'piece':<12} {'seeds':>5} {'first_s':>8} {'call_ms':>10} {'per_round':>9} "

@@ -6,8 +6,9 @@ OUT_DIR:
   curriculum's distance to the final goal, and what tells a healthy critic from a diverging one
   (Q against the band [r_min, r_max] / (1 − γ), the rewards' range and where positive rewards
   come from, f_φ's statistics);
-- summary.md: per seed the env steps at which eval success first reached 0.9, the final
-  success, env steps and wall-clock; then the median over seeds;
+- summary.md: per seed the env steps at which eval success first reached 0.9, the last
+  evaluation's success, the mean success over the last 10% of the run's env steps, env steps
+  and wall-clock; then the median over seeds;
 - curves.png: eval success and curriculum distance to the final goal (paper Fig. 4), mean ±
   standard error over seeds;
 - curriculum.png: each seed's training goals on the maze map / the table, coloured by env steps
@@ -49,6 +50,16 @@ def member_rows(records: list[dict]) -> list[dict]:
         if "eval/success_rate" in rec:
             rows.append({k: latest.get(k, "") for k in COLUMNS})
     return rows
+
+
+def late_mean(env_steps, success, share: float = 0.1) -> float:
+    """Mean eval success over the last `share` of the run's env steps (the evaluations at env
+    steps ≥ (1 − share) × the last one; env_steps, success: same-length sequences). One
+    evaluation of 10 episodes is a noisy estimate; this is the success that lasts."""
+    steps, p = np.asarray(env_steps, float), np.asarray(success, float)
+    if steps.shape != p.shape or steps.size == 0:
+        raise ValueError(f"late_mean: {steps.shape} env steps against {p.shape} success values")
+    return float(p[steps >= (1.0 - share) * steps[-1]].mean())
 
 
 def steps_to(env_steps, success, level: float = 0.9) -> int | None:
@@ -102,18 +113,20 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
             w.writeheader()
             w.writerows(rows)
         curves[m] = rows
-        table.append({"member": m, "steps_to_0.9": steps_to(
-                          [r["env_steps"] for r in rows], [r["eval/success_rate"] for r in rows]),
+        steps, succ = [r["env_steps"] for r in rows], [r["eval/success_rate"] for r in rows]
+        table.append({"member": m, "steps_to_0.9": steps_to(steps, succ),
                       "final_success": rows[-1]["eval/success_rate"],
+                      "late_success": late_mean(steps, succ),
                       "env_steps": int(rows[-1]["env_steps"]),
                       "wall_s": round(float(rows[-1]["wall_s"]), 1)})
     reached = [t["steps_to_0.9"] for t in table if t["steps_to_0.9"] is not None]
     med = median_steps([t["steps_to_0.9"] for t in table])
     lines = [f"# {label}", "",
-             "| member | steps to 0.9 | final success | env steps | wall-clock (s) |",
-             "|---|---|---|---|---|"]
+             "| member | steps to 0.9 | final success | mean success, last 10% of steps | "
+             "env steps | wall-clock (s) |",
+             "|---|---|---|---|---|---|"]
     lines += [f"| {t['member']} | {t['steps_to_0.9'] or '—'} | {t['final_success']:.2f} | "
-              f"{t['env_steps']:,} | {t['wall_s']} |" for t in table]
+              f"{t['late_success']:.2f} | {t['env_steps']:,} | {t['wall_s']} |" for t in table]
     lines += ["", f"Seeds reaching 0.9: {len(reached)} / {len(table)}; median steps to 0.9: "
               + (f"{med:,.0f}" if np.isfinite(med) else "not reached by half the seeds")]
     with open(os.path.join(out, "summary.md"), "w") as f:

@@ -70,9 +70,9 @@ import jax
 import jax.numpy as jnp
 from jax.extend import core as jcore
 
-from experiments.bench_trainer import calls_per_round, filled, row_names, setup
+from experiments.bench_trainer import bench_config, calls_per_round, filled, row_names, setup
 from experiments.benchutil import int_list, overrides
-from outpace_jax.config import TrainConfig, cpu_smoke, resolve
+from outpace_jax.config import TrainConfig
 from outpace_jax.trainer import horizon
 
 __all__ = ["Flops", "Loop", "Count", "count_jaxpr", "count_fn", "measure_trips",
@@ -660,7 +660,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--env", default="PointUMaze")
     p.add_argument("--preset", default="official", choices=("paper", "official"))
     p.add_argument("--seeds", default="1,16", help="comma-separated member counts")
-    p.add_argument("--utd", type=float, default=1.0, help="SAC updates per env step")
+    p.add_argument("--utd", type=float, default=None,
+                   help="SAC updates per env step (default: 1; --quick's 0.25)")
     p.add_argument("--quick", action="store_true", help="cpu_smoke sizes, 2 members at most")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="TrainConfig override (VALUE a Python literal); repeatable. Defaults "
@@ -683,12 +684,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if not args.peak_tflops > 0 or args.while_trips < 0:
         p.error("--peak-tflops must be positive and --while-trips >= 0")
     sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
-    config = TrainConfig(**{"env": args.env, "preset": args.preset, "utd": args.utd,
-                            "cnml_outer_points": 255, "buffer_capacity": 1_000_000, **sets})
+    config = bench_config(
+        args.env, args.preset, args.utd, sets, args.quick,
+        defaults={"cnml_outer_points": 255, "buffer_capacity": 1_000_000})
     if args.quick:
-        config = cpu_smoke(config)
         seed_list = [min(s, 2) for s in seed_list]
-    config = resolve(config)
     times = read_times(args.times) if args.times else None
     print(f"{config.env} ({config.preset}), curriculum {config.curriculum}; FLOPs per call of "
           f"each piece, loops' trip counts multiplied in", flush=True)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments.bench_trainer import calls_per_round
-from outpace_jax.config import TrainConfig, resolve
+from experiments.bench_trainer import bench_config, calls_per_round
+from outpace_jax.config import TrainConfig, cpu_smoke, resolve
 from outpace_jax.trainer import horizon, schedule
 
 
@@ -35,3 +35,19 @@ def test_calls_per_round_equal_the_schedule_counted_over_rounds(kw):
     assert got.keys() == counted.keys()
     for k in counted:
         assert got[k] == pytest.approx(counted[k], abs=1e-12), k
+
+
+def test_explicit_settings_win_over_quick_sizes():
+    """--quick shrinks what the command line leaves open, never what it names: before, its
+    cpu_smoke sizes replaced --set num_envs / goal_every_rounds / eval_every and --utd."""
+    sets = {"num_envs": 20, "goal_every_rounds": 1, "eval_every": 10_000}
+    cfg = bench_config("AntUMaze", "official", 0.5, sets, quick=True,
+                       defaults={"buffer_capacity": 1_000_000})
+    assert (cfg.num_envs, cfg.goal_every_rounds, cfg.eval_every, cfg.utd) == (20, 1, 10_000, 0.5)
+    smoke = cpu_smoke(TrainConfig(env="AntUMaze", preset="official"))
+    # what was not named explicitly is --quick's, the script's defaults included
+    assert (cfg.sac_hidden, cfg.buffer_capacity) == (smoke.sac_hidden, smoke.buffer_capacity)
+    assert bench_config("AntUMaze", "official", None, {}, quick=True).utd == smoke.utd
+    full = bench_config("AntUMaze", "official", None, {}, quick=False,
+                        defaults={"buffer_capacity": 1_000_000})
+    assert (full.utd, full.buffer_capacity) == (TrainConfig().utd, 1_000_000)

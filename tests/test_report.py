@@ -42,6 +42,8 @@ def test_report_write_tables_a_sweep(tmp_path):
     table = report.write(str(sweep), str(tmp_path / "out"), "t")
     assert [t["steps_to_0.9"] for t in table] == [3000, None]
     assert [t["final_success"] for t in table] == [1.0, 0.8]
+    # the last 10% of 4,000 env steps holds only the evaluation at 4,000
+    assert [t["late_success"] for t in table] == [1.0, 0.8]
     with open(tmp_path / "out" / "000_a.csv") as f:
         rows = list(csv.DictReader(f))
     # each eval row carries the latest training metric logged before it
@@ -49,6 +51,17 @@ def test_report_write_tables_a_sweep(tmp_path):
     assert (tmp_path / "out" / "curriculum.png").stat().st_size > 10_000
     text = (tmp_path / "out" / "summary.md").read_text()
     assert "Seeds reaching 0.9: 1 / 2" in text and "not reached by half the seeds" in text
+
+
+def test_late_mean_averages_the_last_share_of_the_run():
+    steps = np.arange(1, 21) * 1000  # 1k … 20k
+    success = np.linspace(0.0, 1.0, 20)
+    # last 10%: env steps ≥ 18,000, the last three evaluations
+    assert report.late_mean(steps, success) == pytest.approx(np.mean(success[-3:]))
+    # the last 50%: ≥ 10,000, the last eleven
+    assert report.late_mean(steps, success, 0.5) == pytest.approx(np.mean(success[-11:]))
+    with pytest.raises(ValueError, match="env steps against"):
+        report.late_mean(steps, success[:-1])
 
 
 def test_compare_table_and_figure(tmp_path):
