@@ -86,6 +86,21 @@ def save_sweep(out: str, config: TrainConfig, seeds: int, grid: Sequence[str]) -
     return path
 
 
+def load_sweep(out: str) -> tuple[TrainConfig, int, tuple[str, ...]] | None:
+    """`save_sweep`'s (config, seeds, grid) back from `<out>/sweep.json`; None where the
+    directory has none. A file that is there but unreadable is a CheckpointError naming it."""
+    path = os.path.join(out, SWEEP_FILE)
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+        return (checkpoint.config_from_dict(saved["config"]), int(saved["seeds"]),
+                tuple(str(g) for g in saved["grid"]))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise checkpoint.CheckpointError(f"sweep file {path!r} cannot be read: {e}") from e
+
+
 def parse(argv: Sequence[str] | None = None) -> Args:
     """Command line → Args. With `--resume DIR` of a sweep that saved its sweep.json, the flags
     are parsed a second time with the saved config, seeds and grid as their defaults, so that a
@@ -93,18 +108,10 @@ def parse(argv: Sequence[str] | None = None) -> Args:
     naming the field, when the checkpoint is restored. A sweep directory without sweep.json
     takes the flags as given."""
     args = tyro.cli(Args, args=argv)
-    if args.resume is None:
+    saved = None if args.resume is None else load_sweep(args.resume)
+    if saved is None:
         return args
-    path = os.path.join(args.resume, SWEEP_FILE)
-    if not os.path.isfile(path):
-        return args
-    try:
-        with open(path) as f:
-            saved = json.load(f)
-        config = checkpoint.config_from_dict(saved["config"])
-        seeds, grid = int(saved["seeds"]), tuple(str(g) for g in saved["grid"])
-    except (OSError, ValueError, KeyError, TypeError) as e:
-        raise checkpoint.CheckpointError(f"sweep file {path!r} cannot be read: {e}") from e
+    config, seeds, grid = saved
     defaults = Args(**dataclasses.asdict(config), seeds=seeds, grid=grid, resume=args.resume)
     return tyro.cli(Args, args=argv, default=defaults)
 

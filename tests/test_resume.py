@@ -143,6 +143,7 @@ def test_sweep_resume_takes_the_saved_flags(tmp_path):
 
     d = str(tmp_path / "sweep")
     sweep_cli.save_sweep(d, OFFICIAL, 3, ("lr=1e-4,3e-4",))
+    assert sweep_cli.load_sweep(d) == (OFFICIAL, 3, ("lr=1e-4,3e-4",))
     args = sweep_cli.parse(["--resume", d])
     assert (args.seeds, args.grid, args.resume) == (3, ("lr=1e-4,3e-4",), d)
     assert train_cli.config_of(args) == OFFICIAL
@@ -151,6 +152,7 @@ def test_sweep_resume_takes_the_saved_flags(tmp_path):
     assert args.seeds == 3
     bare = str(tmp_path / "old")
     os.makedirs(bare)
+    assert sweep_cli.load_sweep(bare) is None
     assert sweep_cli.parse(["--resume", bare]).seeds == sweep_cli.Args().seeds
     with open(os.path.join(d, sweep_cli.SWEEP_FILE), "w") as f:
         f.write("{not json")
