@@ -216,7 +216,9 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                         failed=int(failed.sum()))
 
     pending = None
+    done = start  # rounds done, this call's included
     for r in range(start, n_rounds):
+        done = r + 1
         state, metrics = runner.train_round(state, schedule(config, r))
         # The goals are copied out because the next round donates the state.
         metrics = {**metrics, "goals": jnp.copy(state.goals)}
@@ -250,6 +252,10 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         if m.padding:
             continue
         if log is not None:
+            # The summary's final evaluation, in the member's own log as a single run writes
+            # it (`final`: a resume drops it, the report's per-evaluation rows leave it out).
+            log.write({"env_steps": done * per_round, "wall_s": wall,
+                       **{k: float(v[i]) for k, v in final.items()}, "final": True})
             log.close()
         rows.append({"member": m.name, "setting": m.setting, "seed": m.seed,
                      "final_success": float(final["eval/success_rate"][i]),

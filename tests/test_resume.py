@@ -221,13 +221,17 @@ def test_sweep_resume_after_a_lost_checkpoint(tmp_path):
     per_round = TINY.num_envs * 100
     config = resolve(dataclasses.replace(TINY, total_env_steps=3 * per_round,
                                          checkpoint_every=per_round))
-    sweep_cli.run_program(config, [{}], 2, out, progress=False)
+    summary = sweep_cli.run_program(config, [{}], 2, out, progress=False)
     logs = sorted(d for d in os.listdir(out) if d.startswith("00"))
     first = {}
-    for d in logs:
+    for d, row in zip(logs, summary, strict=True):
         with open(os.path.join(out, d, "metrics.jsonl")) as f:
             first[d] = [json.loads(line) for line in f]
-        assert [r["env_steps"] for r in first[d]] == [per_round, 2 * per_round, 3 * per_round]
+        # every round once, then the summary's final evaluation
+        assert [(r["env_steps"], r.get("final", False)) for r in first[d]] == [
+            (per_round, False), (2 * per_round, False), (3 * per_round, False),
+            (3 * per_round, True)]
+        assert first[d][-1]["eval/success_rate"] == row["final_success"]
         # the member's config.json is a run's config (its own seed), its setting beside it
         assert checkpoint.load_config(os.path.join(out, d)) == dataclasses.replace(
             config, seed=config.seed + logs.index(d))
@@ -255,7 +259,9 @@ def test_sweep_resume_after_a_lost_checkpoint(tmp_path):
     for d in logs:
         with open(os.path.join(out, d, "metrics.jsonl")) as f:
             again = [json.loads(line) for line in f]
-        assert [r["env_steps"] for r in again] == [per_round, 2 * per_round, 3 * per_round]
+        # the lost round once more, then one final evaluation (the first call's was dropped)
+        assert [r["env_steps"] for r in again] == [per_round, 2 * per_round, 3 * per_round,
+                                                   3 * per_round]
         drop = lambda r: {k: v for k, v in r.items() if k != "wall_s"}  # noqa: E731
         assert [drop(r) for r in again] == [drop(r) for r in first[d]]
         assert again[2]["wall_s"] > 1e4  # the run's clock goes on from the earlier calls'

@@ -188,8 +188,9 @@ def test_two_processes_equal_one_and_resume_in_one(tmp_path, members):
     with open(os.path.join(two, "summary.csv")) as f:
         assert [line.rsplit(",", 1)[1] for line in f.read().splitlines()[1:]] == [
             "False", "False", "True", "True"]
-    first = records(two)
-    assert all(len(rows) == 2 for rows in first.values())
+    first = records(two)  # two rounds, then that call's final evaluation
+    assert all([r.get("final", False) for r in rows] == [False, False, True]
+               for rows in first.values())
     run(two, 3, members, tmp, devices_alone, xla, resume=True)
     assert_same(records(two), records(ref), exact)
     if exact:  # final evaluation, failed flags: the summary without the wall-clock
