@@ -31,6 +31,8 @@ def differing(a, b, index=None) -> list[str]:
 def check(part: str) -> None:
     """part "member": member i of the mapped sweep = its seed alone; "sharded": the sweep with
     its members sharded over 4 devices = the same sweep on one."""
+    if part not in ("member", "sharded"):
+        raise ValueError(f"part {part!r}: expected 'member' or 'sharded'")
     import jax
     import jax.numpy as jnp
 
