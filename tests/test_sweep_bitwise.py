@@ -89,9 +89,10 @@ def test_member_bit_for_bit():
 
 # Open (docs/RESULTS.md, "Bit for bit"): on an AMD EPYC host with AVX-512 the sharded sweep
 # leaves the unsharded one in round 0's collect, from the commit that introduced this check on,
-# even with `--xla_cpu_max_isa=AVX`: one env's first success moves by 11 steps (the first
-# physics step from the reset is still equal; the cause is not found). Not strict: it passes
-# where it held.
+# even with `--xla_cpu_max_isa=AVX`: one env's first success moves by 11 steps. The physics
+# alone parts at step 22 of a rollout under the same actions (velocities ≈ 30 ulp apart), so
+# the MJX step compiles to other arithmetic inside the sharded program; which operation is not
+# found. Not strict: it passes where it held.
 @pytest.mark.slow
 @pytest.mark.xfail(reason="sharded ≠ unsharded on some CPUs (AMD EPYC, AVX-512)", strict=False)
 def test_sharding_bit_for_bit():
