@@ -81,6 +81,31 @@ def bench_config(env: str, preset: str, utd: float | None, sets: dict, quick: bo
     return resolve(dataclasses.replace(config, **explicit))
 
 
+def add_run_args(p: argparse.ArgumentParser, preset: str, set_help: str = "") -> None:
+    """The options that name the benchmarked run (this script's and roofline's): --env,
+    --preset (default `preset`), --seeds, --utd, --quick, --set; `run_from_args` reads them."""
+    p.add_argument("--env", default="PointUMaze")
+    p.add_argument("--preset", default=preset, choices=("paper", "official"))
+    p.add_argument("--seeds", default="1,16", help="comma-separated member counts")
+    p.add_argument("--utd", type=float, default=None,
+                   help="SAC updates per env step (default: 1; --quick's 0.25)")
+    p.add_argument("--quick", action="store_true", help="cpu_smoke sizes, 2 members at most")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="TrainConfig override (VALUE a Python literal); repeatable" + set_help)
+
+
+def run_from_args(p: argparse.ArgumentParser, args: argparse.Namespace,
+                  defaults: dict | None = None) -> tuple[TrainConfig, list[int]]:
+    """(`bench_config` of the `add_run_args` options, the member counts: at most 2 each with
+    --quick); a bad --seeds or --set is a parser error."""
+    seed_list = int_list(p, "--seeds", args.seeds)
+    if not seed_list or min(seed_list) < 1:
+        p.error(f"--seeds {args.seeds!r}: member counts must be >= 1")
+    sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
+    config = bench_config(args.env, args.preset, args.utd, sets, args.quick, defaults)
+    return config, [min(s, 2) for s in seed_list] if args.quick else seed_list
+
+
 def setup(config: TrainConfig, seeds: int) -> tuple[Program, Runner, jax.Array, HParams, int]:
     """(program, runner, init keys, hparams, SAC updates per round) of the benchmarked run:
     the Runner vmapped over `seeds` members when seeds > 1, every member at the default
@@ -138,26 +163,15 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
 
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--env", default="PointUMaze")
-    p.add_argument("--preset", default="paper", choices=("paper", "official"))
-    p.add_argument("--seeds", default="1,16", help="comma-separated member counts")
-    p.add_argument("--utd", type=float, default=None,
-                   help="SAC updates per env step (default: 1; --quick's 0.25)")
+    add_run_args(p, preset="paper")
     p.add_argument("--steps", type=int, default=500_000, help="env steps of the projected run")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--csv", default="build/bench_trainer.csv")
-    p.add_argument("--quick", action="store_true", help="cpu_smoke sizes, 2 members at most")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="TrainConfig override (VALUE a Python literal); repeatable")
     p.add_argument("--profile", default=None, metavar="DIR", help="trace each piece into DIR")
     args = p.parse_args(argv)
-    seed_list = int_list(p, "--seeds", args.seeds)
-    if not seed_list or min(seed_list) < 1 or args.repeats < 1:
-        p.error("seeds and repeats must be >= 1")
-    sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
-    config = bench_config(args.env, args.preset, args.utd, sets, args.quick)
-    if args.quick:
-        seed_list = [min(s, 2) for s in seed_list]
+    if args.repeats < 1:
+        p.error(f"--repeats {args.repeats} must be >= 1")
+    config, seed_list = run_from_args(p, args)
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
     dev = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     head = (f"{'piece':<12} {'seeds':>5} {'first_s':>8} {'call_ms':>10} {'per_round':>9} "

@@ -70,8 +70,14 @@ import jax
 import jax.numpy as jnp
 from jax.extend import core as jcore
 
-from experiments.bench_trainer import bench_config, calls_per_round, filled, row_names, setup
-from experiments.benchutil import int_list, overrides
+from experiments.bench_trainer import (
+    add_run_args,
+    calls_per_round,
+    filled,
+    row_names,
+    run_from_args,
+    setup,
+)
 from outpace_jax.config import TrainConfig
 from outpace_jax.trainer import horizon
 
@@ -657,15 +663,8 @@ def report(config: TrainConfig, rows: list[dict], times: dict | None, peak: floa
 
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--env", default="PointUMaze")
-    p.add_argument("--preset", default="official", choices=("paper", "official"))
-    p.add_argument("--seeds", default="1,16", help="comma-separated member counts")
-    p.add_argument("--utd", type=float, default=None,
-                   help="SAC updates per env step (default: 1; --quick's 0.25)")
-    p.add_argument("--quick", action="store_true", help="cpu_smoke sizes, 2 members at most")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="TrainConfig override (VALUE a Python literal); repeatable. Defaults "
-                        "here: cnml_outer_points=255, buffer_capacity=1_000_000")
+    add_run_args(p, preset="official",
+                 set_help=". Defaults here: cnml_outer_points=255, buffer_capacity=1_000_000")
     p.add_argument("--times", default=None, metavar="CSV",
                    help="bench_trainer's CSV (build/bench_trainer.csv): achieved TFLOP/s")
     p.add_argument("--peak-tflops", type=float, default=495.0,
@@ -678,17 +677,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
                         "loops' trips and branches (compiles and runs every piece)")
     p.add_argument("--loops", action="store_true", help="print every loop of every piece")
     args = p.parse_args(argv)
-    seed_list = int_list(p, "--seeds", args.seeds)
-    if not seed_list or min(seed_list) < 1:
-        p.error("seeds must be >= 1")
     if not args.peak_tflops > 0 or args.while_trips < 0:
         p.error("--peak-tflops must be positive and --while-trips >= 0")
-    sets = overrides(p, args.set, allowed={f.name for f in dataclasses.fields(TrainConfig)})
-    config = bench_config(
-        args.env, args.preset, args.utd, sets, args.quick,
-        defaults={"cnml_outer_points": 255, "buffer_capacity": 1_000_000})
-    if args.quick:
-        seed_list = [min(s, 2) for s in seed_list]
+    config, seed_list = run_from_args(
+        p, args, defaults={"cnml_outer_points": 255, "buffer_capacity": 1_000_000})
     times = read_times(args.times) if args.times else None
     print(f"{config.env} ({config.preset}), curriculum {config.curriculum}; FLOPs per call of "
           f"each piece, loops' trip counts multiplied in", flush=True)
