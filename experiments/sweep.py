@@ -216,9 +216,8 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                         failed=int(failed.sum()))
 
     pending = None
-    done = start  # rounds done, this call's included
+    steps = start * per_round  # env steps done per member, this call's rounds included
     for r in range(start, n_rounds):
-        done = r + 1
         state, metrics = runner.train_round(state, schedule(config, r))
         # The goals are copied out because the next round donates the state.
         metrics = {**metrics, "goals": jnp.copy(state.goals)}
@@ -254,7 +253,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         if log is not None:
             # The summary's final evaluation, in the member's own log as a single run writes
             # it (`final`: a resume drops it, the report's per-evaluation rows leave it out).
-            log.write({"env_steps": done * per_round, "wall_s": wall,
+            log.write({"env_steps": steps, "wall_s": wall,
                        **{k: float(v[i]) for k, v in final.items()}, "final": True})
             log.close()
         rows.append({"member": m.name, "setting": m.setting, "seed": m.seed,

@@ -50,24 +50,20 @@ def check(part: str) -> None:
     mapped = Runner(program, batched=True, members="map")
     i = 3
     a = mapped.init(keys, hp)
-    if part == "member":
-        alone = Runner(program)
-        solo = alone.init(keys[i], jax.tree.map(lambda x: x[i], hp))
-    else:
-        sharded = Runner(program, batched=True, members="map", sharding=sharding)
-        s = sharded.init(*jax.device_put((keys, hp), sharding))
+    if part == "member":  # member i against its seed alone
+        other, index = Runner(program), i
+        o = other.init(keys[i], jax.tree.map(lambda x: x[i], hp))
+    else:  # the whole sweep against itself sharded
+        other, index = Runner(program, batched=True, members="map", sharding=sharding), None
+        o = other.init(*jax.device_put((keys, hp), sharding))
     for r in range(ROUNDS):
         a, ma = mapped.train_round(a, schedule(TINY, r))
-        if part == "member":
-            solo, m_solo = alone.train_round(solo, schedule(TINY, r))
-            assert not (bad := differing(a, solo, i)), f"round {r}: member ≠ alone in {bad}"
-            assert not (bad := differing(ma, m_solo, i)), f"round {r}: metrics {bad}"
-            continue
-        s, ms = sharded.train_round(s, schedule(TINY, r))
-        for leaf in jax.tree.leaves(s):
-            assert leaf.sharding.is_equivalent_to(sharding, leaf.ndim), leaf.sharding
-        assert not (bad := differing(s, a)), f"round {r}: sharded ≠ unsharded in {bad}"
-        assert not (bad := differing(ms, ma)), f"round {r}: sharded metrics {bad}"
+        o, mo = other.train_round(o, schedule(TINY, r))
+        if part == "sharded":
+            for leaf in jax.tree.leaves(o):
+                assert leaf.sharding.is_equivalent_to(sharding, leaf.ndim), leaf.sharding
+        assert not (bad := differing(a, o, index)), f"round {r}, {part}: state differs in {bad}"
+        assert not (bad := differing(ma, mo, index)), f"round {r}, {part}: metrics differ in {bad}"
     print(f"bit for bit over {ROUNDS} rounds: " + (f"member {i} = alone" if part == "member"
                                                      else "sharded = unsharded"))
 
