@@ -13,7 +13,8 @@ f_φ block, one meta-NML epoch, evaluation — as the best of `--repeats` calls 
 call (compile time reported separately). The last columns project a whole run from the
 reference schedule (`calls_per_round`): per round 1 / goal_every_rounds proposals, 1 collect,
 n SAC updates, E·T/f_every f_φ blocks, E·T/cnml_every meta-NML epochs, E·T/eval_every
-evaluations. `--set FIELD=VALUE` overrides any TrainConfig field; `--profile DIR` traces one
+evaluations (at most 1; with `--set eval_with_collect=True` as that share of the collects,
+which run the evaluation's episodes in their own batch: row "collect+eval"). `--set FIELD=VALUE` overrides any TrainConfig field; `--profile DIR` traces one
 more call of each piece.
 """
 
@@ -58,14 +59,18 @@ def calls_per_round(config: TrainConfig) -> dict[str, float]:
     config = resolve(config)
     cur = curricula.get(config.curriculum)
     per_round = config.num_envs * horizon(config)
+    # A round evaluates at most once, whatever the multiples of eval_every it holds.
+    evals = min(1.0, per_round / config.eval_every)
+    fused = config.eval_with_collect
     return {
         "propose": float(cur.proposes) / config.goal_every_rounds,
-        "collect": 1.0,
+        "collect": 1.0 - evals * fused,
+        "collect_evaluate": evals * fused,
         "sac": 1.0 if round(config.utd * per_round) else 0.0,
         "f_phi": float(cur.learns_potential or config.reward == "potential")
         * per_round / config.f_every,
         "cnml_epoch": float(cur.learns_cnml) * per_round / config.cnml_every,
-        "evaluate": per_round / config.eval_every,
+        "evaluate": evals * (not fused),
     }
 
 
@@ -133,7 +138,8 @@ def filled(fns: dict, state):
 
 def row_names(n_sac: int, f_steps: int) -> dict[str, str]:
     """Table row → key of `Runner.pieces` and of `calls_per_round`, in the order timed."""
-    return {"propose": "propose", "collect": "collect", f"sac x{n_sac}": "sac",
+    return {"propose": "propose", "collect": "collect", "collect+eval": "collect_evaluate",
+            f"sac x{n_sac}": "sac",
             f"f_phi x{f_steps}": "f_phi", "cnml epoch": "cnml_epoch", "evaluate": "evaluate"}
 
 
@@ -149,7 +155,9 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
     rows = []
     for name, key in row_names(n_sac, cfg.f_steps).items():
         fn, per = fns[key], w[key]
-        if per == 0.0:
+        # The evaluation form not in use is timed too (weight 0): the two side by side are
+        # what decides `eval_with_collect`.
+        if per == 0.0 and key not in ("evaluate", "collect_evaluate"):
             continue
         print(f"  {name} ...", flush=True)  # a time-limited run shows where it stopped
         state, first, best = _timed(fn, state, repeats)

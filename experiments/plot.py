@@ -26,6 +26,28 @@ def load_records(run_dir: str) -> list[dict]:
         return [json.loads(line) for line in f if line.strip()]
 
 
+def evaluation_steps(rec: dict) -> int:
+    """Env steps of the policy that a record's evaluation measured: eval/env_steps where
+    logged (an evaluation inside a round's collect measures the policy the round started
+    from), else the record's env steps (an evaluation after its round)."""
+    return int(rec.get("eval/env_steps", rec["env_steps"]))
+
+
+def evaluations(records: list[dict]) -> list[tuple[int, dict]]:
+    """(env steps of the evaluated policy, record) of each evaluation in `load_records` order;
+    the end-of-run evaluation (`final`) only where it measured a later policy than the last
+    logged one (it repeats that one when the last round evaluated)."""
+    out = []
+    for rec in records:
+        if "eval/success_rate" not in rec:
+            continue
+        step = evaluation_steps(rec)
+        if rec.get("final") and out and step <= out[-1][0]:
+            continue
+        out.append((step, rec))
+    return out
+
+
 def _grid(low, high, n=64):
     xs = np.linspace(low[0], high[0], n)
     ys = np.linspace(low[1], high[1], n)
@@ -120,7 +142,7 @@ def redraw(run_dir: str) -> list[str]:
     """Draw every plot whose inputs exist in run_dir; returns the written paths."""
     records = load_records(run_dir)
     out = []
-    evals = [(r["env_steps"], r["eval/success_rate"]) for r in records if "eval/success_rate" in r]
+    evals = [(step, r["eval/success_rate"]) for step, r in evaluations(records)]
     fig, ax = plt.subplots(figsize=(5, 3.5))
     if evals:
         x, y = zip(*evals, strict=True)

@@ -25,7 +25,8 @@ import warnings
 
 import numpy as np
 
-from experiments.plot import curriculum_panels, env_map, load_records, logged_goals
+from experiments.plot import (curriculum_panels, env_map, evaluations, load_records,
+                             logged_goals)
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
            "train/goal_to_final", "train/goal_to_final_min", "train/touched_final",
@@ -40,15 +41,25 @@ PANELS = (("eval/success_rate", "eval success rate"),
 
 
 def member_rows(records: list[dict]) -> list[dict]:
-    """One row per evaluation of a member's `load_records`; each training metric from the
-    latest round that logged it."""
+    """One row per evaluation of a member's `load_records` (`plot.evaluations`), at the env
+    steps of the evaluated policy; each training metric from the latest round that logged it
+    by then (for an evaluation inside a round's collect, the round before)."""
+    evaluated = {id(rec): step for step, rec in evaluations(records)}
     rows, latest = [], {}
+
+    def row(rec: dict, step: int) -> dict:
+        ev = {k: v for k, v in rec.items() if k.startswith("eval/")}
+        return {k: latest.get(k, "") for k in COLUMNS} | {k: v for k, v in ev.items()
+                                                           if k in COLUMNS} | {"env_steps": step}
+
     for rec in records:
-        if rec.get("final"):
-            continue
-        latest.update({k: v for k, v in rec.items() if isinstance(v, int | float)})
-        if "eval/success_rate" in rec:
-            rows.append({k: latest.get(k, "") for k in COLUMNS})
+        step = evaluated.get(id(rec))
+        if step is not None and step < rec["env_steps"]:
+            rows.append(row(rec, step))
+        if not rec.get("final"):
+            latest.update({k: v for k, v in rec.items() if isinstance(v, int | float)})
+        if step is not None and step >= rec["env_steps"]:
+            rows.append(row(rec, step))
     return rows
 
 

@@ -206,7 +206,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             if "eval/success_rate" in row:
                 success[i] = row["eval/success_rate"]
                 if np.isnan(reached[i]) and success[i] >= 0.9:
-                    reached[i] = steps
+                    reached[i] = row.get("eval/env_steps", steps)  # the evaluated policy's
             if log is not None:
                 log.write({"round": r, "env_steps": steps, "wall_s": wall, **row,
                            "failed": bool(failed[i]), "goals": goals[i].round(3).tolist()})
@@ -245,6 +245,10 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             break
     bar.close()
     final = _gathered(runner.evaluate(state), f"{out} final", sync_timeout_s)
+    # The final evaluation counts as the others do (`plot.evaluations`): it is the only one
+    # of the last policy where the evaluations ride in the next round's collect.
+    late = np.isnan(reached) & (final["eval/success_rate"] >= 0.9)
+    reached[late] = steps
     wall = clock.run_s()
     rows = []
     for i, (m, log) in enumerate(zip(mems, logs, strict=True)):
@@ -293,7 +297,7 @@ def aggregate(out: str, rows: list[dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from experiments.plot import load_records
+    from experiments.plot import evaluations, load_records
 
     keys = ["member", "setting", "seed", "final_success", "steps_to_0.9", "wall_s", "failed"]
     with open(os.path.join(out, "summary.csv"), "w") as f:
@@ -310,8 +314,8 @@ def aggregate(out: str, rows: list[dict]) -> None:
         for r in rows:
             if r["setting"] != setting or r["failed"]:
                 continue
-            ev = [(x["env_steps"], x["eval/success_rate"]) for x in load_records(r["dir"])
-                  if "eval/success_rate" in x and not x.get("final")]
+            ev = [(step, x["eval/success_rate"])
+                  for step, x in evaluations(load_records(r["dir"]))]
             curves.append(np.asarray(ev))
         if not curves:
             continue

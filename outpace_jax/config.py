@@ -343,6 +343,10 @@ class TrainConfig:
     explore_filter_step: int = 2048  # post-success: env step from which p_CNML ranks them
     eval_every: int = 10_000  # env steps between evaluations at the final goal
     eval_episodes: int = 10  # episodes per evaluation
+    # Evaluate inside the next round's collect, in the same batch of env steps as its
+    # training episodes (`trainer.Program.collect`), instead of in env steps of its own after
+    # the round: the same policies are evaluated, at no extra env-step latency.
+    eval_with_collect: bool = False
     # host side
     checkpoint_every: int = 100_000  # env steps between checkpoints (host side)
     run_dir: str | None = None  # where metrics, plots and checkpoints go (host side)

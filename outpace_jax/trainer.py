@@ -57,7 +57,9 @@ class Schedule:
     sac_updates: int
     f_steps: int
     cnml_epochs: int
-    evaluate: bool
+    evaluate: bool  # evaluate the policy that ends the round, after it (`Program.evaluate`)
+    # evaluate the policy that starts the round inside its collect (`eval_with_collect`)
+    evaluate_in_collect: bool = False
 
 
 def make_env(config: TrainConfig) -> envs_mjx.GoalEnv:
@@ -100,8 +102,23 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
         sac_updates=0 if after <= config.seed_steps else int(round(config.utd * per_round)),
         f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps * train_f,
         cnml_epochs=n_cnml * cur.learns_cnml,
-        evaluate=multiples(config.eval_every, before) > 0,
+        **_evaluations(config, round_index, per_round),
     )
+
+
+def _evaluations(config: TrainConfig, r: int, per_round: int) -> dict[str, bool]:
+    """When round r evaluates. The policies evaluated are those at the ends of the rounds that
+    hold a multiple of eval_every. Apart, each right after its round (`evaluate`); with
+    `eval_with_collect`, inside the next round's collect, which starts from that same policy
+    (`evaluate_in_collect`; round 0's collect also evaluates the initial policy), and the last
+    round's own is left to the run's final evaluation."""
+    def holds(i: int) -> bool:  # round i's steps [i·P, (i+1)·P) hold a multiple of eval_every
+        return i >= 0 and -(-(i + 1) * per_round // config.eval_every) > -(
+            -i * per_round // config.eval_every)
+
+    if not config.eval_with_collect:
+        return {"evaluate": holds(r), "evaluate_in_collect": False}
+    return {"evaluate": False, "evaluate_in_collect": r == 0 or holds(r - 1)}
 
 
 def _lift(v: np.ndarray, x: jax.Array) -> jax.Array:
@@ -237,18 +254,33 @@ class Program:
         return self.curriculum.propose(self, state)
 
     # ---- rollouts (Alg. 1 lines 4–14) ---------------------------------------------------------
-    def collect(self, state: TrainState, random_actions: bool) -> tuple[TrainState, dict]:
+    def collect(self, state: TrainState, random_actions: bool, evaluate: bool = False
+                ) -> tuple[TrainState, dict]:
+        """One round's E training episodes (Alg. 1 lines 4–14) into the buffers and the pool.
+
+        evaluate (static): also run `evaluate`'s episodes of the policy the round starts from,
+        in the same batch of env steps (E + eval_episodes envs): an evaluation then costs no
+        env steps of its own, which matters where one env step's latency is what a round
+        waits for (the Ant). Its metrics are `evaluate`'s, with eval/env_steps the env steps
+        of that policy (the round's start, not its end)."""
         cfg, env = self.config, self.env
         E, T = cfg.num_envs, self.T
         rng, k_reset, k_goal, k_roll = jax.random.split(state.rng, 4)
         es = jax.vmap(env.reset)(jax.random.split(k_reset, E))
         ag0 = es.info["achieved_goal"]
+        n_eval = cfg.eval_episodes if evaluate else 0
+        if evaluate:  # the evaluation's episodes ride behind the training ones: rows E…
+            # `evaluate`'s starts, drawn from a key of their own: the training episodes' keys,
+            # and so their numbers, are those of a round without an evaluation.
+            ev = jax.vmap(env.reset)(self._eval_keys(state))
         noise = state.hp.goal_noise * self._noise_axes
         if not self.curriculum.episode_noise:
             noise = 0.0 * noise
         goals = curriculum.episode_goals(k_goal, state.goals, E, noise,
                                          *self._goal_clip, ag0, env.success_radius)
         es = jax.vmap(env.with_goal)(es, goals)
+        if evaluate:
+            es = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), es, ev)
         use_p = (state.env_steps >= cfg.explore_filter_step) & (state.cnml_epochs > 0)
         ctx_key, k_roll = jax.random.split(k_roll)
         if self.curriculum.learns_cnml:
@@ -263,23 +295,27 @@ class Program:
                 return jnp.zeros(q.shape[:1], jnp.float32)
 
         def step(carry, xs):
-            es, reached, since, first = carry
+            es, reached, since, first, hit = carry
             key, t = xs
             k_act, k_exp, k_p = jax.random.split(key, 3)
-            raw = es.obs[:, : self.O]
-            ag = es.info["achieved_goal"]
-            goal = es.info["goal"]
+            raw = es.obs[:E, : self.O]
+            ag = es.info["achieved_goal"][:E]
+            goal = es.info["goal"][:E]
             if random_actions:
                 a = jax.random.uniform(k_act, (E, self.A), minval=env.action_low[None],
                                        maxval=env.action_high[None])
             else:
-                a = sac.act(state.sac, self.scale_obs(es.obs), k_act, False)
+                a = sac.act(state.sac, self.scale_obs(es.obs[:E]), k_act, False)
+            if evaluate:  # `evaluate`'s deterministic actions
+                a = jnp.concatenate([a, sac.act(state.sac, self.scale_obs(es.obs[E:]), k_act,
+                                                True)])
             nxt = jax.vmap(env.step)(es, a)
-            succ = nxt.info["success"] > 0
+            hit = hit | (nxt.info["success"][E:] > 0)
+            succ = nxt.info["success"][:E] > 0
             first = jnp.where(succ & ~reached & (first < 0), t, first)
             # A NaN-recovery reset inside the episode (the Ant's guard) is a jump that no
             # transition may bridge: the buffers and the pool read a trajectory as continuous.
-            jumped = (nxt.metrics["nan_physics"] > es.metrics["nan_physics"]
+            jumped = (nxt.metrics["nan_physics"][:E] > es.metrics["nan_physics"][:E]
                       if "nan_physics" in es.metrics else jnp.zeros((E,), bool))
             reached = reached | succ
             since = since + 1
@@ -287,23 +323,29 @@ class Program:
 
             def new_goals():
                 return curriculum.explore_goals(
-                    k_exp, nxt.info["achieved_goal"], lambda q: p_fn(q, k_p),
+                    k_exp, nxt.info["achieved_goal"][:E], lambda q: p_fn(q, k_p),
                     self.c.explore_radius * self._noise_axes, cfg.explore_candidates, env.goal_low,
                     env.goal_high, use_p)
 
             # Lazy under the sweep's member vmap: p is asked for only when a member switches.
             fresh = batching.cond_any(jnp.any(switch), new_goals,
-                                      lambda: nxt.info["goal"])
-            new_goal = jnp.where(switch[:, None], fresh, nxt.info["goal"])
+                                      lambda: nxt.info["goal"][:E])
+            new_goal = jnp.where(switch[:, None], fresh, nxt.info["goal"][:E])
+            if evaluate:  # the evaluation's episodes keep the final goal
+                new_goal = jnp.concatenate([new_goal, nxt.info["goal"][E:]])
             nxt = jax.vmap(env.with_goal)(nxt, new_goal)
             since = jnp.where(switch, 0, since)
-            rec = (raw, ag, goal, a, jumped)
-            return (nxt, reached, since, first), rec
+            rec = (raw, ag, goal, a[:E], jumped)
+            return (nxt, reached, since, first, hit), rec
 
         init = (es, jnp.zeros((E,), bool), jnp.zeros((E,), jnp.int32),
-                jnp.full((E,), -1, jnp.int32))
-        (es, reached, _, first), (raw, ag, goal, act, jumped) = jax.lax.scan(
+                jnp.full((E,), -1, jnp.int32), jnp.zeros((n_eval,), bool))
+        (es, reached, _, first, hit), (raw, ag, goal, act, jumped) = jax.lax.scan(
             step, init, (jax.random.split(k_roll, T), jnp.arange(T, dtype=jnp.int32)))
+        eval_metrics = {}
+        if evaluate:
+            eval_metrics = self._eval_metrics(state, hit, es.info["achieved_goal"][E:])
+            es = jax.tree.map(lambda x: x[:E], es)
         # [T, E, ...] → [E, T, ...], final state appended to obs and ag.
         raw = jnp.concatenate([raw, es.obs[None, :, : self.O]], axis=0).swapaxes(0, 1)
         ag = jnp.concatenate([ag, es.info["achieved_goal"][None]], axis=0).swapaxes(0, 1)
@@ -345,6 +387,7 @@ class Program:
             "train/final_dist": jnp.mean(jnp.linalg.norm(ag[:, -1] - final, axis=-1)),
             "train/nan_actions": jnp.sum(es.metrics["nan_actions"]),
             "train/cut_episodes": jnp.sum((cut < T).astype(jnp.float32)),
+            **eval_metrics,
         }
         return state, metrics
 
@@ -456,8 +499,8 @@ class Program:
     def evaluate(self, state: TrainState) -> dict:
         """eval/success_rate over eval_episodes deterministic episodes on the final goal
         (an episode counts as a success at its first success, as if it ended there)."""
-        env, n = self.env, self.config.eval_episodes
-        keys = jax.random.split(jax.random.fold_in(state.rng, 7), n)
+        env = self.env
+        keys = self._eval_keys(state)
         es = jax.vmap(env.reset)(keys)
 
         def step(carry, _):
@@ -466,13 +509,24 @@ class Program:
             es = jax.vmap(env.step)(es, a)
             return (es, hit | (es.info["success"] > 0)), None
 
-        (es, hit), _ = jax.lax.scan(step, (es, jnp.zeros((n,), bool)), None, length=self.T)
-        final = env.final_goal[None]
+        (es, hit), _ = jax.lax.scan(step, (es, jnp.zeros((keys.shape[0],), bool)), None,
+                                    length=self.T)
+        return self._eval_metrics(state, hit, es.info["achieved_goal"])
+
+    def _eval_keys(self, state: TrainState) -> jax.Array:
+        """The evaluation episodes' reset keys [eval_episodes]: a function of the state's key
+        alone, so that an evaluation inside a collect starts the episodes `evaluate` would."""
+        return jax.random.split(jax.random.fold_in(state.rng, 7), self.config.eval_episodes)
+
+    def _eval_metrics(self, state: TrainState, hit: jax.Array, ag_end: jax.Array) -> dict:
+        """Evaluation metrics from the episodes' successes hit [n] and last achieved goals
+        [n, G]; eval/env_steps: the env steps of the evaluated policy (`state`'s)."""
+        final = self.env.final_goal[None]
         return {
             "eval/success_rate": jnp.mean(hit.astype(jnp.float32)),
-            "eval/final_dist": jnp.mean(jnp.linalg.norm(es.info["achieved_goal"] - final,
-                                                        axis=-1)),
+            "eval/final_dist": jnp.mean(jnp.linalg.norm(ag_end - final, axis=-1)),
             "eval/goal_to_final": jnp.mean(jnp.linalg.norm(state.goals - final, axis=-1)),
+            "eval/env_steps": state.env_steps.astype(jnp.float32),
         }
 
     # ---- one iteration ----------------------------------------------------------------------
@@ -489,7 +543,7 @@ def _round(state, plan: Schedule, propose, collect, sac_updates, potential_block
     if plan.propose:
         state, m = propose(state)
         metrics.update(m)
-    state, m = collect(state, plan.random_actions)
+    state, m = collect(state, plan.random_actions, plan.evaluate_in_collect)
     metrics.update(m)
     if plan.sac_updates:
         state, m = sac_updates(state, plan.sac_updates)
@@ -553,9 +607,9 @@ class Runner:
         p = program
         self._propose = jax.jit(wrap(p.propose), donate_argnums=0)
         self._collect = {
-            flag: jax.jit(wrap(functools.partial(p.collect, random_actions=flag)),
-                          donate_argnums=0)
-            for flag in (False, True)
+            (flag, ev): jax.jit(wrap(functools.partial(p.collect, random_actions=flag,
+                                                       evaluate=ev)), donate_argnums=0)
+            for flag in (False, True) for ev in (False, True)
         }
         self._sac = functools.lru_cache(maxsize=None)(
             lambda n: jax.jit(wrap(functools.partial(p.sac_updates, n=n)), donate_argnums=0))
@@ -569,7 +623,7 @@ class Runner:
         self.init = jax.jit(wrap(p.init), out_shardings=placement)
 
     def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
-        return _round(state, plan, self._propose, lambda s, r: self._collect[r](s),
+        return _round(state, plan, self._propose, lambda s, r, ev: self._collect[r, ev](s),
                       lambda s, n: self._sac(n)(s), lambda s, n: self._f(n)(s), self._cnml,
                       self._eval)
 
@@ -579,7 +633,8 @@ class Runner:
     def pieces(self, sac_updates: int, f_steps: int) -> dict[str, Callable]:
         """The jitted pieces of a round by name, each state -> (state, metrics) with the state
         donated: what a benchmark or a profiler times one at a time."""
-        return {"propose": self._propose, "collect_random": self._collect[True],
-                "collect": self._collect[False], "sac": self._sac(sac_updates),
+        return {"propose": self._propose, "collect_random": self._collect[True, False],
+                "collect": self._collect[False, False],
+                "collect_evaluate": self._collect[False, True], "sac": self._sac(sac_updates),
                 "f_phi": self._f(f_steps), "cnml_epoch": self._cnml,
                 "evaluate": lambda s: (s, self._eval(s))}

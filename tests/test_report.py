@@ -53,6 +53,35 @@ def test_report_write_tables_a_sweep(tmp_path):
     assert "Seeds reaching 0.9: 1 / 2" in text and "not reached by half the seeds" in text
 
 
+def test_member_rows_place_evaluations_at_the_evaluated_policy():
+    """Rows of a run that evaluates inside the next round's collect (eval/env_steps = the
+    round's start): each row at the evaluated policy's env steps, with the training metrics
+    of the round that ended there; the final evaluation counts where it measured a later policy
+    than the last row, and not where it repeats the last row's."""
+    per = 500
+    recs = []
+    for r in range(4):  # round r: trains on [r·500, (r+1)·500); even rounds evaluate their start
+        rec = {"round": r, "env_steps": (r + 1) * per, "wall_s": 10.0 * (r + 1),
+               "train/goal_to_final": 9.0 - r}
+        if r % 2 == 0:
+            rec |= {"eval/success_rate": 0.25 * r, "eval/env_steps": r * per}
+        recs.append(rec)
+    final = {"env_steps": 4 * per, "wall_s": 41.0, "eval/success_rate": 1.0,
+             "eval/env_steps": 4 * per, "final": True}
+    rows = report.member_rows(recs + [final])
+    assert [(r["env_steps"], r["eval/success_rate"]) for r in rows] == [
+        (0, 0.0), (1000, 0.5), (2000, 1.0)]
+    # round 2's evaluation measured the policy round 1 ended with: round 1's metric
+    assert [r["train/goal_to_final"] for r in rows] == ["", 8.0, 6.0]
+    assert [r["wall_s"] for r in rows] == ["", 20.0, 40.0]
+    # an evaluation after its round (no eval/env_steps) repeated by the final one: one row
+    after = [{"env_steps": 500, "wall_s": 1.0, "train/goal_to_final": 3.0,
+              "eval/success_rate": 0.5}, {"env_steps": 500, "eval/success_rate": 0.5,
+                                          "final": True}]
+    assert [(r["env_steps"], r["train/goal_to_final"]) for r in report.member_rows(after)] == [
+        (500, 3.0)]
+
+
 def test_late_mean_averages_the_last_share_of_the_run():
     steps = np.arange(1, 21) * 1000  # 1k … 20k
     success = np.linspace(0.0, 1.0, 20)

@@ -197,7 +197,8 @@ def test_times_csv_gives_achieved_rates(tmp_path):
     cfg = resolve(cpu_smoke(TrainConfig(env="PointUMaze", preset="official",
                                         sac_hidden=(16, 16), cnml_hidden=(16, 16))))
     n_sac = int(round(cfg.utd * cfg.num_envs * Program(cfg).T))
-    names = list(bench_trainer.row_names(n_sac, cfg.f_steps))
+    weights = bench_trainer.calls_per_round(cfg)  # the pieces a round calls
+    names = [n for n, k in bench_trainer.row_names(n_sac, cfg.f_steps).items() if weights[k]]
     path = tmp_path / "bench_trainer.csv"
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["piece", "seeds", "first_s", "call_ms", "per_round",

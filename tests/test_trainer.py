@@ -314,3 +314,56 @@ def test_probe_reward_sources_match_the_reward_formula(runner):
     assert np.all((src["age"] >= 1) & (src["age"] <= size)), src["age"]
     slot = (int(state.main.ptr) - src["age"]) % state.main.capacity
     np.testing.assert_array_equal(np.asarray(state.main.next_ag)[slot], src["next_ag"])
+
+
+def _eval_policies(config, n_rounds):
+    """Env steps of the policies the rounds of a run evaluate (from `schedule`): after a round
+    at its end, or inside a collect at the round's start."""
+    per = config.num_envs * 100
+    steps = set()
+    for r in range(n_rounds):
+        plan = schedule(config, r)
+        if plan.evaluate:
+            steps.add((r + 1) * per)
+        if plan.evaluate_in_collect:
+            steps.add(r * per)
+    return steps
+
+
+@pytest.mark.parametrize("num_envs,eval_every", [(1, 2000), (3, 2000), (7, 1000), (30, 2000)])
+def test_evaluations_inside_collect_measure_the_same_policies(num_envs, eval_every):
+    """eval_with_collect moves each evaluation into the next round's collect: the policies
+    evaluated (by env steps) are those of the default schedule (the ends of the rounds that
+    hold a multiple of eval_every, counted step by step here), the initial one added, the last
+    round's left to the run's final evaluation."""
+    apart = TrainConfig(num_envs=num_envs, eval_every=eval_every)
+    fused = dataclasses.replace(apart, eval_with_collect=True)
+    per = num_envs * 100
+    for n in (6000 // num_envs, 6000 // num_envs + 1):
+        want = {(r + 1) * per for r in range(n)
+                if any(t % eval_every == 0 for t in range(r * per, (r + 1) * per))}
+        assert _eval_policies(apart, n) == want
+        assert _eval_policies(fused, n) == (want - {n * per}) | {0}
+        assert not any(schedule(fused, r).evaluate for r in range(n))
+
+
+def test_evaluation_inside_collect_is_the_evaluation_and_leaves_training_alone(runner):
+    """collect(evaluate=True) (CPU): the training part of the round, every leaf of the state
+    and every train/ metric, equals a collect without it bit for bit, and the evaluation equals
+    `evaluate` of the state the collect started from (the same episodes in a larger batch of
+    env steps: equal to float32 rounding)."""
+    prog = runner.program
+    state = runner.init(jax.random.PRNGKey(4), prog.default_hparams())
+    state, _ = run_rounds(runner, state, [0, 1])  # a trained policy that sometimes succeeds
+    start = jax.device_get(state)
+    ev = jax.device_get(runner.evaluate(state))
+    plain, m_plain = jax.device_get(jax.jit(lambda s: prog.collect(s, False))(start))
+    fused, m_fused = jax.device_get(jax.jit(lambda s: prog.collect(s, False, True))(start))
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(fused), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert set(m_fused) == set(m_plain) | set(ev)
+    for k in m_plain:
+        np.testing.assert_array_equal(m_plain[k], m_fused[k], err_msg=k)
+    for k in ev:
+        np.testing.assert_allclose(m_fused[k], ev[k], rtol=1e-5, atol=1e-5, err_msg=k)
+    assert float(m_fused["eval/env_steps"]) == int(start.env_steps) == 800
