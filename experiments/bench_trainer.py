@@ -14,8 +14,9 @@ call (compile time reported separately). The last columns project a whole run fr
 reference schedule (`calls_per_round`): per round 1 / goal_every_rounds proposals, 1 collect,
 n SAC updates, E·T/f_every f_φ blocks, E·T/cnml_every meta-NML epochs, E·T/eval_every
 evaluations (at most 1; with `--set eval_with_collect=True` as that share of the collects,
-which run the evaluation's episodes in their own batch: row "collect+eval"). `--set FIELD=VALUE` overrides any TrainConfig field; `--profile DIR` traces one
-more call of each piece.
+which run the evaluation's episodes in their own batch: row "collect+eval"; the form not in
+use is timed too, at weight 0). `--set FIELD=VALUE` overrides any TrainConfig field;
+`--profile DIR` traces one more call of each piece.
 """
 
 from __future__ import annotations

@@ -515,7 +515,8 @@ class Program:
 
     def _eval_keys(self, state: TrainState) -> jax.Array:
         """The evaluation episodes' reset keys [eval_episodes]: a function of the state's key
-        alone, so that an evaluation inside a collect starts the episodes `evaluate` would."""
+        alone, so that an evaluation inside a collect starts the episodes `evaluate` of the
+        previous round's end would, unless a proposal drew from the key in between."""
         return jax.random.split(jax.random.fold_in(state.rng, 7), self.config.eval_episodes)
 
     def _eval_metrics(self, state: TrainState, hit: jax.Array, ag_end: jax.Array) -> dict:

@@ -265,3 +265,44 @@ def test_sweep_resume_after_a_lost_checkpoint(tmp_path):
         drop = lambda r: {k: v for k, v in r.items() if k != "wall_s"}  # noqa: E731
         assert [drop(r) for r in again] == [drop(r) for r in first[d]]
         assert again[2]["wall_s"] > 1e4  # the run's clock goes on from the earlier calls'
+
+
+@pytest.mark.slow
+def test_sweep_with_evaluations_inside_collect_matches_the_default(tmp_path):
+    """A 2-seed sweep with eval_with_collect against the same sweep without it (CPU): every
+    training row equal bit for bit, each policy both evaluate (after round 0 and at the end)
+    giving the same success and distance (to 1e-5: round 1 does not propose, so its collect
+    draws the evaluation's starts from the key `evaluate` had), each evaluation logged at the
+    env steps of the policy it measured, and the summary's steps to 0.9 and final success the
+    same."""
+    from experiments import sweep as sweep_cli
+    from experiments.plot import evaluations, load_records
+    from tests.test_trainer import TINY
+
+    per_round = TINY.num_envs * 100
+    base = resolve(dataclasses.replace(TINY, total_env_steps=3 * per_round, goal_every_rounds=2))
+    runs = {}
+    for fused in (False, True):
+        out = str(tmp_path / f"fused{fused}")
+        config = dataclasses.replace(base, eval_with_collect=fused)
+        summary = sweep_cli.run_program(config, [{}], 2, out, progress=False)
+        members = sorted(d for d in os.listdir(out) if d.startswith("00"))
+        runs[fused] = summary, [load_records(os.path.join(out, d)) for d in members]
+    (s_apart, apart), (s_fused, fused) = runs[False], runs[True]
+    assert [(r["steps_to_0.9"], r["final_success"]) for r in s_apart] == [
+        (r["steps_to_0.9"], r["final_success"]) for r in s_fused]
+    for a, f in zip(apart, fused, strict=True):
+        train = [{k: v for k, v in r.items() if not k.startswith("eval/") and k != "wall_s"}
+                 for r in a if not r.get("final")]
+        assert train == [{k: v for k, v in r.items() if not k.startswith("eval/")
+                          and k != "wall_s"} for r in f if not r.get("final")]
+        ev_a = {s: r for s, r in evaluations(a)}
+        ev_f = {s: r for s, r in evaluations(f)}
+        # after round 0 and at the end (apart: in round 2's row, repeated by the final one);
+        # fused: the initial policy too, and round 0's end inside round 1's collect
+        assert sorted(ev_a) == [per_round, 3 * per_round]
+        assert sorted(ev_f) == [0, per_round, 3 * per_round]
+        assert ev_f[per_round]["round"] == 1 and ev_f[3 * per_round].get("final")
+        for s in ev_a:
+            for k in ("eval/success_rate", "eval/final_dist"):
+                assert ev_f[s][k] == pytest.approx(ev_a[s][k], abs=1e-5), (s, k)
