@@ -165,8 +165,12 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
         if profile_dir:
             trace_dir = f"{profile_dir}/{seeds}_{name.split()[0]}"
             state = profile_trace.profile_step(fn, state, trace_dir)
-        rows.append({"piece": name, "seeds": seeds, "first_s": first, "call_ms": best * 1e3,
-                     "per_round": per, "round_ms": best * 1e3 * per})
+        r = {"piece": name, "seeds": seeds, "first_s": first, "call_ms": best * 1e3,
+             "per_round": per, "round_ms": best * 1e3 * per}
+        # printed at once: a run stopped by a time limit keeps the pieces it timed
+        print(f"{r['piece']:<12} {r['seeds']:>5} {r['first_s']:>8.2f} {r['call_ms']:>10.2f} "
+              f"{r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)
+        rows.append(r)
     return rows
 
 
@@ -191,9 +195,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print(head)
         print("-" * len(head))
         got = bench(config, s, args.repeats, args.profile)
-        for r in got:
-            print(f"{r['piece']:<12} {r['seeds']:>5} {r['first_s']:>8.2f} {r['call_ms']:>10.2f} "
-                  f"{r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)
         round_s = sum(r["round_ms"] for r in got) / 1e3
         compile_s = sum(r["first_s"] for r in got)
         run_s = round_s * args.steps / per_round
