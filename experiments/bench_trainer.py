@@ -33,7 +33,7 @@ from experiments import profile_trace
 from experiments.benchutil import int_list, overrides, write_csv
 from outpace_jax import curricula
 from outpace_jax.config import HParams, TrainConfig, cpu_smoke, resolve
-from outpace_jax.trainer import Program, Runner, horizon
+from outpace_jax.trainer import Program, Runner, horizon, sac_updates_per_round
 
 
 def _timed(fn, state, repeats):
@@ -67,7 +67,7 @@ def calls_per_round(config: TrainConfig) -> dict[str, float]:
         "propose": float(cur.proposes) / config.goal_every_rounds,
         "collect": 1.0 - evals * fused,
         "collect_evaluate": evals * fused,
-        "sac": 1.0 if round(config.utd * per_round) else 0.0,
+        "sac": 1.0 if sac_updates_per_round(config) else 0.0,
         "f_phi": float(cur.learns_potential or config.reward == "potential")
         * per_round / config.f_every,
         "cnml_epoch": float(cur.learns_cnml) * per_round / config.cnml_every,
@@ -124,7 +124,7 @@ def setup(config: TrainConfig, seeds: int) -> tuple[Program, Runner, jax.Array, 
         hp = jax.tree.map(lambda x: np.broadcast_to(x, (seeds,)), hp)
     else:
         keys = jax.random.PRNGKey(program.config.seed)
-    n_sac = int(round(program.config.utd * program.config.num_envs * program.T))
+    n_sac = sac_updates_per_round(program.config)
     return program, runner, keys, hp, n_sac
 
 

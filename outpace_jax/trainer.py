@@ -27,7 +27,7 @@ from outpace_jax import batching, cnml, curricula, curriculum, potential, replay
 from outpace_jax.config import HParams, TrainConfig, default_hparams, resolve
 
 __all__ = ["MEMBER_LOOPS", "Program", "Runner", "Schedule", "TrainState", "over_members",
-           "schedule"]
+           "sac_updates_per_round", "schedule"]
 
 
 @struct.dataclass
@@ -72,6 +72,12 @@ def horizon(config: TrainConfig) -> int:
     return make_env(config).horizon
 
 
+def sac_updates_per_round(config: TrainConfig) -> int:
+    """SAC updates of a round after the seed steps: utd × E·T, rounded."""
+    config = resolve(config)
+    return int(round(config.utd * config.num_envs * horizon(config)))
+
+
 def schedule(config: TrainConfig, round_index: int) -> Schedule:
     """The reference schedule in env steps, mapped onto rounds of E·T env steps."""
     config = resolve(config)
@@ -99,7 +105,7 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
         random_actions=seeding,
         propose=(cur.proposes and round_index % config.goal_every_rounds == 0
                  and round_index > 0),
-        sac_updates=0 if after <= config.seed_steps else int(round(config.utd * per_round)),
+        sac_updates=0 if after <= config.seed_steps else sac_updates_per_round(config),
         f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps * train_f,
         cnml_epochs=n_cnml * cur.learns_cnml,
         **_evaluations(config, round_index, per_round),
