@@ -7,7 +7,10 @@
 #                         the two halves of a zstd tarball of the warp-lang wheel's contents
 #                         (76 MB without warp-clang.so, examples and tests), made with
 #     tar cf - warp warp_lang-1.18.0.dist-info | zstd -19 --long=27 -o w.tar.zst; split -n 2 w.tar.zst part.
-#   .wpa/zstd or .wpb/zstd (optional) a zstd binary with its libraries, where the machine has none.
+#   .wpa/zstd or .wpb/zstd (optional) a zstd binary with its libraries, where the machine has none;
+#   or the halves of an xz tarball (`xz -9`, 79 MB), which Python's lzma unpacks with no binary.
+# Each half (≈ 40 MB) can reach the machine on its own; sourcing this script after each one
+# collects them in /tmp/wparts and unpacks once both are there.
 # The halves may arrive in two steps: the tarball is unpacked once both are in /tmp/wparts.
 mkdir -p /tmp/site /tmp/wparts
 for d in .wpa .wpb; do
@@ -19,7 +22,12 @@ if [ -d .wx ]; then
     --target /tmp/site .wx/*.whl || return 1
 fi
 if [ ! -d /tmp/site/warp ] && [ -f /tmp/wparts/part.aa ] && [ -f /tmp/wparts/part.ab ]; then
-  cat /tmp/wparts/part.aa /tmp/wparts/part.ab | zstd -d --long=27 -q | tar xf - -C /tmp/site || return 1
+  if head -c 6 /tmp/wparts/part.aa | grep -q "7zXZ"; then  # an xz tarball: Python unpacks it
+    cat /tmp/wparts/part.aa /tmp/wparts/part.ab | python3 -c "import sys, tarfile
+tarfile.open(fileobj=sys.stdin.buffer, mode='r|xz').extractall('/tmp/site', filter='data')" || return 1
+  else
+    cat /tmp/wparts/part.aa /tmp/wparts/part.ab | zstd -d --long=27 -q | tar xf - -C /tmp/site || return 1
+  fi
 fi
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_triton_gemm_any=true"
+export PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1 XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_triton_gemm_any=true"
 ls /tmp/wparts; [ -d /tmp/site/warp ] && echo "warp staged" || echo "warp not staged yet"
