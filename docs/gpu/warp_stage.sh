@@ -9,9 +9,8 @@
 #     tar cf - warp warp_lang-1.18.0.dist-info | zstd -19 --long=27 -o w.tar.zst; split -n 2 w.tar.zst part.
 #   .wpa/zstd or .wpb/zstd (optional) a zstd binary with its libraries, where the machine has none;
 #   or the halves of an xz tarball (`xz -9`, 79 MB), which Python's lzma unpacks with no binary.
-# Each half (≈ 40 MB) can reach the machine on its own; sourcing this script after each one
-# collects them in /tmp/wparts and unpacks once both are there.
-# The halves may arrive in two steps: the tarball is unpacked once both are in /tmp/wparts.
+# The halves (≈ 40 MB each) may arrive in two steps: sourcing this script after each collects
+# them in /tmp/wparts, and the tarball is unpacked once both are there.
 mkdir -p /tmp/site /tmp/wparts
 for d in .wpa .wpb; do
   [ -x "$d/zstd" ] && export PATH=$PWD/$d:$PATH LD_LIBRARY_PATH=$PWD/$d:${LD_LIBRARY_PATH:-}
