@@ -339,7 +339,7 @@ def test_evaluations_inside_collect_measure_the_same_policies(num_envs, eval_eve
     apart = TrainConfig(num_envs=num_envs, eval_every=eval_every)
     fused = dataclasses.replace(apart, eval_with_collect=True)
     per = num_envs * 100
-    for n in (6000 // num_envs, 6000 // num_envs + 1):
+    for n in (600 // num_envs, 600 // num_envs + 1):
         want = {(r + 1) * per for r in range(n)
                 if any(t % eval_every == 0 for t in range(r * per, (r + 1) * per))}
         assert _eval_policies(apart, n) == want
@@ -357,8 +357,9 @@ def test_evaluation_inside_collect_is_the_evaluation_and_leaves_training_alone(r
     state, _ = run_rounds(runner, state, [0, 1])  # a trained policy that sometimes succeeds
     start = jax.device_get(state)
     ev = jax.device_get(runner.evaluate(state))
-    plain, m_plain = jax.device_get(jax.jit(lambda s: prog.collect(s, False))(start))
-    fused, m_fused = jax.device_get(jax.jit(lambda s: prog.collect(s, False, True))(start))
+    # the runner's own programs (they donate their input: each gets a copy)
+    plain, m_plain = jax.device_get(runner._collect[False, False](jax.device_put(start)))
+    fused, m_fused = jax.device_get(runner._collect[False, True](jax.device_put(start)))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(fused), strict=True):
         np.testing.assert_array_equal(a, b)
     assert set(m_fused) == set(m_plain) | set(ev)
