@@ -46,10 +46,9 @@ def member_rows(records: list[dict]) -> list[dict]:
     evaluated = {id(rec): step for step, rec in evaluations(records)}
     rows, latest = [], {}
 
-    def row(rec: dict, step: int) -> dict:
-        ev = {k: v for k, v in rec.items() if k.startswith("eval/")}
-        return {k: latest.get(k, "") for k in COLUMNS} | {k: v for k, v in ev.items()
-                                                           if k in COLUMNS} | {"env_steps": step}
+    def row(rec: dict, step: int) -> dict:  # rec's own evaluation, the training of `latest`
+        return {k: rec[k] if k.startswith("eval/") and k in rec else latest.get(k, "")
+                for k in COLUMNS} | {"env_steps": step}
 
     for rec in records:
         step = evaluated.get(id(rec))

@@ -206,7 +206,7 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             if "eval/success_rate" in row:
                 success[i] = row["eval/success_rate"]
                 if np.isnan(reached[i]) and success[i] >= 0.9:
-                    reached[i] = row.get("eval/env_steps", steps)  # the evaluated policy's
+                    reached[i] = row["eval/env_steps"]  # the evaluated policy's
             if log is not None:
                 log.write({"round": r, "env_steps": steps, "wall_s": wall, **row,
                            "failed": bool(failed[i]), "goals": goals[i].round(3).tolist()})
@@ -256,7 +256,8 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             continue
         if log is not None:
             # The summary's final evaluation, in the member's own log as a single run writes
-            # it (`final`: a resume drops it, the report's per-evaluation rows leave it out).
+            # it (`final`: a resume drops it; `plot.evaluations` counts it only where it
+            # measured a later policy than the last logged evaluation).
             log.write({"env_steps": steps, "wall_s": wall,
                        **{k: float(v[i]) for k, v in final.items()}, "final": True})
             log.close()
