@@ -580,7 +580,9 @@ def over_members(f: Callable, how: str = "vmap",
     multiply-adds, whose contraction depends on the surrounding fusion
     (`XLA_FLAGS=--xla_cpu_max_isa=AVX`; measured: every leaf equal over 3 rounds with it,
     last-bit differences in SAC's Adam moments without). With a sharding, "map" runs under
-    `shard_map`, each device looping over its own members, so sharding changes no bit either."""
+    `shard_map`, each device looping over its own members; sharding then changes no bit either
+    once XLA's common-subexpression elimination is off as well (`--xla_disable_hlo_passes=cse`:
+    compiled for several devices, CSE merges other expressions; tests/test_sweep_bitwise.py)."""
     if how not in MEMBER_LOOPS:
         raise ValueError(f"member loop {how!r} not in {MEMBER_LOOPS}")
     if how == "vmap":

@@ -1,8 +1,8 @@
 """Bit-for-bit sweeps on CPU (issue #8): with `members="map"` and no fused multiply-adds, a
-member is its seed run alone in every bit, and sharding the members over 4 devices changes no
-bit. XLA flags are read once per process, so the check runs in a child process with
-`--xla_cpu_max_isa=AVX` (no FMA) and 4 host devices; `python tests/test_sweep_bitwise.py
-[member|sharded]` runs one part directly."""
+member is its seed run alone in every bit, and, with XLA's common-subexpression elimination off
+as well, sharding the members over 4 devices changes no bit. XLA flags are read once per
+process, so each part runs in a child process with its flags (`FLAGS`) and 4 host devices;
+`XLA_FLAGS="…" python tests/test_sweep_bitwise.py [member|sharded]` runs one part directly."""
 
 import os
 import subprocess
@@ -10,7 +10,16 @@ import sys
 
 import pytest
 
-FLAGS = "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4"
+# No FMA (its contraction depends on the surrounding fusion) for both parts. Sharded: CSE off
+# too. Compiled for several devices, the program goes through the SPMD passes first, and CSE
+# then merges other expressions than in the one-device program (measured on a PointUMaze
+# rollout: 38 fewer adds, 24 fewer multiplies and 34 fewer slices per device), after which
+# the physics rounds differently in the last bits (velocities ≈ 30 ulp apart after 22 steps,
+# one env's first success 11 steps earlier); with CSE off on both sides they are equal. Which
+# merged expression changes the rounding has not been isolated.
+FLAGS = {"member": "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4",
+         "sharded": "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4 "
+                    "--xla_disable_hlo_passes=cse"}
 ROUNDS = 3  # round 0: collect, f_φ, eval; 1: + propose, SAC, meta-NML; 2: + SAC, eval
 
 
@@ -70,7 +79,7 @@ def check(part: str) -> None:
 
 def _child(part: str) -> None:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {**os.environ, "XLA_FLAGS": FLAGS, "PYTHONPATH": root}
+    env = {**os.environ, "XLA_FLAGS": FLAGS[part], "PYTHONPATH": root}
     env.pop("JAX_DISABLE_MOST_OPTIMIZATIONS", None)  # the compiler settings users get (conftest)
     proc = subprocess.run([sys.executable, os.path.abspath(__file__), part], env=env, cwd=root,
                           capture_output=True, text=True, timeout=1800)
@@ -83,14 +92,7 @@ def test_member_bit_for_bit():
     _child("member")
 
 
-# Open (docs/RESULTS.md, "Bit for bit"): on an AMD EPYC host with AVX-512 the sharded sweep
-# leaves the unsharded one in round 0's collect, from the commit that introduced this check on,
-# even with `--xla_cpu_max_isa=AVX`: one env's first success moves by 11 steps. The physics
-# alone parts at step 22 of a rollout under the same actions (velocities ≈ 30 ulp apart), so
-# the MJX step compiles to other arithmetic inside the sharded program; which operation is not
-# found. Not strict: it passes where it held.
 @pytest.mark.slow
-@pytest.mark.xfail(reason="sharded ≠ unsharded on some CPUs (AMD EPYC, AVX-512)", strict=False)
 def test_sharding_bit_for_bit():
     _child("sharded")
 
