@@ -78,6 +78,11 @@ def sac_updates_per_round(config: TrainConfig) -> int:
     return int(round(config.utd * config.num_envs * horizon(config)))
 
 
+def _multiples(every: int, lo: int, hi: int) -> int:
+    """How many multiples of `every` lie in [lo, hi) (none where lo >= hi)."""
+    return max(-(-hi // every) - (-(-lo // every)), 0)
+
+
 def schedule(config: TrainConfig, round_index: int) -> Schedule:
     """The reference schedule in env steps, mapped onto rounds of E·T env steps."""
     config = resolve(config)
@@ -85,14 +90,10 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
     before, after = round_index * per_round, (round_index + 1) * per_round
     seeding = before < config.seed_steps
 
-    def multiples(every: int, lo: int) -> int:
-        """How many multiples of `every` lie in [lo, after)."""
-        return max(-(-after // every) - (-(-lo // every)), 0) if lo < after else 0
-
     def learning(every: int) -> int:
         """Multiples of `every` at or after the seed steps (reference: f_φ and meta-NML train
         on `step % every == 0` once the seed steps are over)."""
-        return multiples(every, max(before, config.seed_steps))
+        return _multiples(every, max(before, config.seed_steps), after)
 
     def once(step: int) -> int:
         return int(before <= step < after)
@@ -119,8 +120,7 @@ def _evaluations(config: TrainConfig, r: int, per_round: int) -> dict[str, bool]
     (`evaluate_in_collect`; round 0's collect also evaluates the initial policy), and the last
     round's own is left to the run's final evaluation."""
     def holds(i: int) -> bool:  # round i's steps [i·P, (i+1)·P) hold a multiple of eval_every
-        return i >= 0 and -(-(i + 1) * per_round // config.eval_every) > -(
-            -i * per_round // config.eval_every)
+        return i >= 0 and _multiples(config.eval_every, i * per_round, (i + 1) * per_round) > 0
 
     if not config.eval_with_collect:
         return {"evaluate": holds(r), "evaluate_in_collect": False}

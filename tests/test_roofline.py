@@ -14,7 +14,7 @@ import pytest
 from experiments import bench_trainer, roofline
 from outpace_jax import sac
 from outpace_jax.config import TrainConfig, cpu_smoke, resolve
-from outpace_jax.trainer import Program, Runner
+from outpace_jax.trainer import Program, Runner, sac_updates_per_round
 
 # Distinct widths, so that a layer counted with the wrong fan-in or fan-out shows.
 HIDDEN = (16, 24, 32)
@@ -196,7 +196,7 @@ def test_times_csv_gives_achieved_rates(tmp_path):
     sets = ["--set", "sac_hidden=(16,16)", "--set", "cnml_hidden=(16,16)"]
     cfg = resolve(cpu_smoke(TrainConfig(env="PointUMaze", preset="official",
                                         sac_hidden=(16, 16), cnml_hidden=(16, 16))))
-    n_sac = int(round(cfg.utd * cfg.num_envs * Program(cfg).T))
+    n_sac = sac_updates_per_round(cfg)
     weights = bench_trainer.calls_per_round(cfg)  # the pieces a round calls
     names = [n for n, k in bench_trainer.row_names(n_sac, cfg.f_steps).items() if weights[k]]
     path = tmp_path / "bench_trainer.csv"

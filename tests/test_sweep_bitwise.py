@@ -17,9 +17,8 @@ import pytest
 # the physics rounds differently in the last bits (velocities ≈ 30 ulp apart after 22 steps,
 # one env's first success 11 steps earlier); with CSE off on both sides they are equal. Which
 # merged expression changes the rounding has not been isolated.
-FLAGS = {"member": "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4",
-         "sharded": "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4 "
-                    "--xla_disable_hlo_passes=cse"}
+_NO_FMA = "--xla_cpu_max_isa=AVX --xla_force_host_platform_device_count=4"
+FLAGS = {"member": _NO_FMA, "sharded": _NO_FMA + " --xla_disable_hlo_passes=cse"}
 ROUNDS = 3  # round 0: collect, f_φ, eval; 1: + propose, SAC, meta-NML; 2: + SAC, eval
 
 
