@@ -242,6 +242,8 @@ def ant_maze_xml(config: AntUMazeConfig = AntUMazeConfig()) -> str:
 class AntUMaze(GoalEnv):
     """The ant U maze as a `GoalEnv` (module docstring has the model and the choices)."""
 
+    layout: MazeLayout = U_LAYOUT  # the point mazes' U, so maps and free-space tests are shared
+
     def __init__(self, config: AntUMazeConfig = AntUMazeConfig()):
         self.config = config
         self.mj_model = mujoco.MjModel.from_xml_string(ant_maze_xml(config))
@@ -267,6 +269,12 @@ class AntUMaze(GoalEnv):
             action_low=(-1.0,) * self.mj_model.nu,
             action_high=(1.0,) * self.mj_model.nu,
         )
+
+    # ---- maze extras ------------------------------------------------------------------------
+    def is_free(self, xy: jax.Array, margin: float = 0.0) -> jax.Array:
+        """xy: [..., 2] → bool [...]: in the U maze's free space, ≥ margin (max-norm) from every
+        wall (the point mazes' test, on the same layout)."""
+        return self.layout.is_free(xy, margin)
 
     # ---- physics ------------------------------------------------------------------------------
     def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array, jax.Array]:

@@ -7,10 +7,13 @@ OUT_DIR:
   (Q against the band [r_min, r_max] / (1 − γ), the rewards' range and where positive rewards
   come from, f_φ's statistics);
 - summary.md: per seed the env steps at which eval success first reached 0.9, the last
-  evaluation's success, the mean success over the last 10% of the run's env steps, env steps
-  and wall-clock; then the median over seeds;
+  evaluation's success, the mean success over the last 10% of the run's env steps, the first
+  evaluation with the critics' Q mean above the band of returns, env steps and wall-clock;
+  then the median over seeds;
 - curves.png: eval success and curriculum distance to the final goal (paper Fig. 4), mean ±
   standard error over seeds;
+- critics.png: each seed's Q mean against the top of the band of returns (where a critic
+  diverges; summary.md gives the first evaluation above it, `band_exit`);
 - curriculum.png: each seed's training goals on the maze map / the table, coloured by env steps
   (paper Fig. 3), from the goals the sweep logs every round and the env's map.
 """
@@ -80,6 +83,29 @@ def steps_to(env_steps, success, level: float = 0.9) -> int | None:
     return None
 
 
+BAND_RUN = 3
+
+
+def band_exit(rows: list[dict], run: int = BAND_RUN) -> int | None:
+    """Env steps of the first of `run` evaluations in a row whose Q mean lies above the band's
+    top, r_max / (1 − γ), after the Q mean first lay inside it (at the start the critics'
+    outputs are near 0, above a top that negative rewards put below 0). No return of the
+    sampled rewards is larger than the top, so a critic above it has left the returns it fits:
+    the divergence the logs show before its Q grows geometrically. The top leaves out SAC's
+    entropy bonus, so a Q mean slightly above it can be healthy where α·H is large against the
+    rewards (critics.png tells the two apart). None if there is no such run, or the rows hold
+    no Q metrics."""
+    above = [r.get("sac/q_mean", "") != "" and r.get("sac/q_band_high", "") != ""
+             and float(r["sac/q_mean"]) > float(r["sac/q_band_high"]) for r in rows]
+    inside = [r.get("sac/q_mean", "") != "" and not a for r, a in zip(rows, above, strict=True)]
+    if True not in inside:
+        return None
+    for i in range(inside.index(True), len(rows) - run + 1):
+        if all(above[i:i + run]):
+            return int(rows[i]["env_steps"])
+    return None
+
+
 def median_steps(steps: list[int | None]) -> float:
     """Median over seeds of the steps to 0.9. A seed that never reached it counts as beyond its
     budget (+inf), so the median is inf when half the seeds or more never did; nan for none."""
@@ -126,21 +152,24 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
         table.append({"member": m, "steps_to_0.9": steps_to(steps, succ),
                       "final_success": rows[-1]["eval/success_rate"],
                       "late_success": late_mean(steps, succ),
+                      "band_exit": band_exit(rows),
                       "env_steps": int(rows[-1]["env_steps"]),
                       "wall_s": round(float(rows[-1]["wall_s"]), 1)})
     reached = [t["steps_to_0.9"] for t in table if t["steps_to_0.9"] is not None]
     med = median_steps([t["steps_to_0.9"] for t in table])
     lines = [f"# {label}", "",
              "| member | steps to 0.9 | final success | mean success, last 10% of steps | "
-             "env steps | wall-clock (s) |",
-             "|---|---|---|---|---|---|"]
+             "Q above the band from | env steps | wall-clock (s) |",
+             "|---|---|---|---|---|---|---|"]
     lines += [f"| {t['member']} | {t['steps_to_0.9'] or '—'} | {t['final_success']:.2f} | "
-              f"{t['late_success']:.2f} | {t['env_steps']:,} | {t['wall_s']} |" for t in table]
+              f"{t['late_success']:.2f} | {t['band_exit'] or '—'} | {t['env_steps']:,} | "
+              f"{t['wall_s']} |" for t in table]
     lines += ["", f"Seeds reaching 0.9: {len(reached)} / {len(table)}; median steps to 0.9: "
               + (f"{med:,.0f}" if np.isfinite(med) else "not reached by half the seeds")]
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     _plot(curves, os.path.join(out, "curves.png"), label)
+    _plot_critics(curves, os.path.join(out, "critics.png"), label)
     with open(os.path.join(sweep_dir, members[0], "config.json")) as f:
         config = json.load(f)
     # The goals are logged once per round: thin them to ≈ 300 rounds per panel.
@@ -168,6 +197,35 @@ def _plot(curves: dict, path: str, label: str) -> None:
         ax.plot(x, mean, lw=2, color="k", label=f"mean ± s.e. (n={len(y)})")
         ax.fill_between(x, mean - se, mean + se, color="k", alpha=0.15)
     finish_panels(fig, axes, path, label)
+
+
+def _plot_critics(curves: dict, path: str, label: str) -> None:
+    """Each member's Q mean against the band's top r_max / (1 − γ) (dashed), on a symlog axis:
+    a diverging critic leaves the band and then grows geometrically. Nothing is drawn where no
+    row holds Q metrics."""
+    with_q = {m: [r for r in rows if r.get("sac/q_mean", "") != ""] for m, rows in curves.items()}
+    with_q = {m: rows for m, rows in with_q.items() if rows}
+    if not with_q:
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for i, (m, rows) in enumerate(with_q.items()):
+        x = [r["env_steps"] for r in rows]
+        line, = ax.plot(x, [float(r["sac/q_mean"]) for r in rows], lw=1, label=m)
+        ax.plot(x, [float(r["sac/q_band_high"]) for r in rows], "--", lw=0.7,
+                color=line.get_color(), label="band top" if i == 0 else None)
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set(xlabel="env steps", ylabel="Q mean (sampled batch)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle(label, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def finish_panels(fig, axes, path: str, title: str) -> None:

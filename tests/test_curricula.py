@@ -12,7 +12,6 @@ import pytest
 from scipy.optimize import linear_sum_assignment
 
 import envs_mjx
-from envs_mjx import ant_maze
 from outpace_jax import curricula, curriculum, potential, sac
 from outpace_jax.config import ENV_CONSTANTS, resolve
 from outpace_jax.curricula import currot, hgg, uniform
@@ -208,7 +207,7 @@ def _free_numpy(layout, xy, margin):
 def test_uniform_goals_are_free_and_uniform(env_name):
     env = envs_mjx.make(env_name)
     fake = types.SimpleNamespace(env=env, c=ENV_CONSTANTS[env_name])
-    layout = env.layout if hasattr(env, "layout") else ant_maze.U_LAYOUT
+    layout = env.layout
     lo, hi = uniform.goal_box(fake)
     n = 2000
     goals = np.asarray(jax.jit(lambda k: uniform.sample_free(

@@ -15,7 +15,6 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 import envs_mjx
-from envs_mjx import ant_maze
 from outpace_jax import curricula
 from outpace_jax.config import ENV_CONSTANTS
 from outpace_jax.curricula import alpgmm, uniform
@@ -205,7 +204,7 @@ def test_mixture_goals_are_free(env_name):
     wall-cell loop) and most still come from the mixture."""
     env = envs_mjx.make(env_name)
     prog = types.SimpleNamespace(env=env, c=ENV_CONSTANTS[env_name])
-    layout = env.layout if hasattr(env, "layout") else ant_maze.U_LAYOUT
+    layout = env.layout
     lo, hi = uniform.goal_box(prog)
     off, width = alpgmm.goal_scale(lo, hi)
     centre = (np.array([4.0, 3.0]) - off) / width  # the wall block's lower edge, inside the U

@@ -49,6 +49,8 @@ def test_report_write_tables_a_sweep(tmp_path):
     # each eval row carries the latest training metric logged before it
     assert [float(r["train/goal_to_final"]) for r in rows] == [5.0, 4.0, 3.0, 2.0]
     assert (tmp_path / "out" / "curriculum.png").stat().st_size > 10_000
+    assert [t["band_exit"] for t in table] == [None, None]  # these rows hold no Q metrics
+    assert not (tmp_path / "out" / "critics.png").exists()
     text = (tmp_path / "out" / "summary.md").read_text()
     assert "Seeds reaching 0.9: 1 / 2" in text and "not reached by half the seeds" in text
 
@@ -80,6 +82,23 @@ def test_member_rows_place_evaluations_at_the_evaluated_policy():
                                           "final": True}]
     assert [(r["env_steps"], r["train/goal_to_final"]) for r in report.member_rows(after)] == [
         (500, 3.0)]
+
+
+def test_band_exit_is_the_first_of_three_evaluations_above_the_band_after_inside():
+    def rows(q, top=2.0):
+        return [{"env_steps": 6000 * i, "sac/q_mean": a, "sac/q_band_high": top}
+                for i, a in enumerate(q)]
+
+    # above from the start (the critics' first outputs) does not count until Q was inside
+    assert report.band_exit(rows([3, 3, 3, -4, 3, 5, 9, -1])) == 24000
+    # two in a row are not three; equal to the top is inside; below the bottom is no exit above
+    assert report.band_exit(rows([0, 3, 3, 2, 3, 3, 2, -1e4, -1e4, -1e4])) is None
+    # the run of three may end at the last row
+    assert report.band_exit(rows([0, 0, 0, 0, 0, 3, 3, 3])) == 30000
+    # never inside: no exit; rows without Q metrics (""); no rows
+    assert report.band_exit(rows([3, 3, 3, 3])) is None
+    assert report.band_exit([{"env_steps": 0, "sac/q_mean": "", "sac/q_band_high": ""}] * 3) is None
+    assert report.band_exit([]) is None
 
 
 def test_late_mean_averages_the_last_share_of_the_run():

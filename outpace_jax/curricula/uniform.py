@@ -1,8 +1,8 @@
 """Uniform goals: each proposal draws K goals uniformly from the env's free goal space.
 
-Free space: the point mazes' free cells (`PointMazeEnv.is_free`) and the ant's U maze
-(`ant_maze.U_LAYOUT`), at least `FREE_MARGIN` from a wall (the OUTPACE reference's uniform
-feasible-goal sampler keeps 0.5 from the walls); elsewhere (Sawyer) the goal box, intersected
+Free space: the mazes' free cells (`is_free` of the point mazes and of the ant's U maze), at
+least `FREE_MARGIN` from a wall (the OUTPACE reference's uniform feasible-goal sampler keeps 0.5
+from the walls); elsewhere (Sawyer) the goal box, intersected
 with the env's per-episode goal clip (push goals stay on the table). Fixed shapes under jit:
 `DRAWS_PER_GOAL` × K uniform draws in the box, K of the free ones picked uniformly (a draw
 that is not free is never picked unless no draw is free, which the mazes' free fractions make
@@ -35,10 +35,6 @@ def free_test(env) -> Callable[[jax.Array], jax.Array] | None:
     """xy [..., G] → bool [...] free-space test of a maze env (None: no walls to avoid)."""
     if hasattr(env, "is_free"):
         return lambda g: env.is_free(g, FREE_MARGIN)
-    from envs_mjx import ant_maze
-
-    if isinstance(env, ant_maze.AntUMaze):
-        return lambda g: ant_maze.U_LAYOUT.is_free(g, FREE_MARGIN)
     return None
 
 
