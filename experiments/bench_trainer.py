@@ -15,8 +15,9 @@ reference schedule (`calls_per_round`): per round 1 / goal_every_rounds proposal
 n SAC updates, E·T/f_every f_φ blocks, E·T/cnml_every meta-NML epochs, E·T/eval_every
 evaluations (at most 1; with `--set eval_with_collect=True` as that share of the collects,
 which run the evaluation's episodes in their own batch: row "collect+eval"; the form not in
-use is timed too, at weight 0). `--set FIELD=VALUE` overrides any TrainConfig field;
-`--profile DIR` traces one more call of each piece.
+use is timed too, at weight 0; with `--set interleave_updates=True` the collects make the
+round's SAC updates, and the row "sac x<n>" is left out). `--set FIELD=VALUE` overrides any
+TrainConfig field; `--profile DIR` traces one more call of each piece.
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def calls_per_round(config: TrainConfig) -> dict[str, float]:
         "propose": float(cur.proposes) / config.goal_every_rounds,
         "collect": 1.0 - evals * fused,
         "collect_evaluate": evals * fused,
-        "sac": 1.0 if sac_updates_per_round(config) else 0.0,
+        # with interleave_updates the collects make them (`Runner.pieces`)
+        "sac": float(bool(sac_updates_per_round(config)) and not config.interleave_updates),
         "f_phi": float(cur.learns_potential or config.reward == "potential")
         * per_round / config.f_every,
         "cnml_epoch": float(cur.learns_cnml) * per_round / config.cnml_every,

@@ -151,6 +151,12 @@ class TrainConfig:
     # episode at a time and updates after every env step. E = 1 is the closest (the policy
     # is one episode old at most); larger E trades that for throughput.
     num_envs: int = 1
+    # The round's SAC updates inside its collect instead of after it: utd·E updates after
+    # every env step of the E envs (after every 2nd where that is not a whole number of
+    # actor periods), so the acting policy is at most 2 env steps old whatever E, as in the
+    # reference's loop; the buffers are the round's start's (episodes enter them when they
+    # end, as there). The evaluation inside the collect keeps the round's starting policy.
+    interleave_updates: bool = False
     num_goals: int = 20  # K curriculum goals per proposal
     goal_every_rounds: int = 20  # rounds per proposal: every 20 episodes with E = 1
     seed_steps: int | None = None  # random-action env steps before SAC learns (None: env's)

@@ -4,6 +4,7 @@ One training iteration is
 
     propose → collect → sac_updates → potential_block → cnml_epochs
 
+(with `interleave_updates` the sac_updates run inside the collect, between its env steps);
 each a pure, jittable function of the state (`Program` holds only static structure). The host
 loop (`experiments/train.py`) decides *how many* updates of each kind a round gets from the
 env-step schedule (REFERENCE §2: f_φ every 1000 steps, meta-NML every 3000, one SAC update per env
@@ -60,6 +61,8 @@ class Schedule:
     evaluate: bool  # evaluate the policy that ends the round, after it (`Program.evaluate`)
     # evaluate the policy that starts the round inside its collect (`eval_with_collect`)
     evaluate_in_collect: bool = False
+    # make the round's sac_updates inside its collect (`interleave_updates`)
+    sac_in_collect: bool = False
 
 
 def make_env(config: TrainConfig) -> envs_mjx.GoalEnv:
@@ -76,6 +79,21 @@ def sac_updates_per_round(config: TrainConfig) -> int:
     """SAC updates of a round after the seed steps: utd × E·T, rounded."""
     config = resolve(config)
     return int(round(config.utd * config.num_envs * horizon(config)))
+
+
+def interleave_chunk(updates: int, T: int, period: int) -> tuple[int, int]:
+    """(c, k): a collect of T env steps that makes `updates` SAC updates inside makes k of
+    them after every c env steps, c the fewest steps whose share is a whole number of the
+    actor's `period` (SAC updates come in blocks of one period)."""
+    if updates % T:
+        raise ValueError(f"interleave_updates: {updates} SAC updates per round are not a whole "
+                         f"number per env step of the {T}-step episodes (utd × num_envs must "
+                         f"be an integer)")
+    c = period // np.gcd(period, updates // T)
+    if T % c:
+        raise ValueError(f"interleave_updates: the {T}-step episodes do not split into "
+                         f"chunks of {c} env steps of whole actor periods ({period})")
+    return int(c), int(c * (updates // T))
 
 
 def _multiples(every: int, lo: int, hi: int) -> int:
@@ -109,6 +127,7 @@ def schedule(config: TrainConfig, round_index: int) -> Schedule:
         sac_updates=0 if after <= config.seed_steps else sac_updates_per_round(config),
         f_steps=(learning(config.f_every) + once(config.f_first_step)) * config.f_steps * train_f,
         cnml_epochs=n_cnml * cur.learns_cnml,
+        sac_in_collect=config.interleave_updates,
         **_evaluations(config, round_index, per_round),
     )
 
@@ -172,6 +191,8 @@ class Program:
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
             second_order=config.cnml_second_order, n_outer=config.cnml_outer_points)
         self.candidate_stride = config.candidate_stride
+        if config.interleave_updates:  # a clear error now rather than at the first round
+            interleave_chunk(sac_updates_per_round(config), self.T, self.sac_config.period)
         self._noise_axes = np.asarray(self.c.noise_axes or (1.0,) * self.G, np.float32)
         clip = self.c.goal_clip or (env.spec.goal_low, env.spec.goal_high)
         self._goal_clip = tuple(np.asarray(b, np.float32) for b in clip)
@@ -260,15 +281,20 @@ class Program:
         return self.curriculum.propose(self, state)
 
     # ---- rollouts (Alg. 1 lines 4–14) ---------------------------------------------------------
-    def collect(self, state: TrainState, random_actions: bool, evaluate: bool = False
-                ) -> tuple[TrainState, dict]:
+    def collect(self, state: TrainState, random_actions: bool, evaluate: bool = False,
+                updates: int = 0) -> tuple[TrainState, dict]:
         """One round's E training episodes (Alg. 1 lines 4–14) into the buffers and the pool.
 
         evaluate (static): also run `evaluate`'s episodes of the policy the round starts from,
         in the same batch of env steps (E + eval_episodes envs): an evaluation then costs no
         env steps of its own, which matters where one env step's latency is what a round
         waits for (the Ant). Its metrics are `evaluate`'s, with eval/env_steps the env steps
-        of that policy (the round's start, not its end)."""
+        of that policy (the round's start, not its end).
+        updates (static): SAC updates made inside the collect (`interleave_updates`): k of
+        `sac_updates` after every c env steps (`interleave_chunk`), from the key
+        fold_in(state.rng, 1), on the buffers of the round's start; the training episodes act
+        with the policy of that moment, the evaluation's with the round's starting one. Its
+        metrics are `sac_updates`' over all of them."""
         cfg, env = self.config, self.env
         E, T = cfg.num_envs, self.T
         rng, k_reset, k_goal, k_roll = jax.random.split(state.rng, 4)
@@ -300,7 +326,9 @@ class Program:
             def p_fn(q, key):
                 return jnp.zeros(q.shape[:1], jnp.float32)
 
-        def step(carry, xs):
+        start = state  # the round's start: what `evaluate` and a collect without updates act with
+
+        def step(carry, xs, learner: sac.SACState):
             es, reached, since, first, hit = carry
             key, t = xs
             k_act, k_exp, k_p = jax.random.split(key, 3)
@@ -311,9 +339,9 @@ class Program:
                 a = jax.random.uniform(k_act, (E, self.A), minval=env.action_low[None],
                                        maxval=env.action_high[None])
             else:
-                a = sac.act(state.sac, self.scale_obs(es.obs[:E]), k_act, False)
-            if evaluate:  # `evaluate`'s deterministic actions
-                a = jnp.concatenate([a, sac.act(state.sac, self.scale_obs(es.obs[E:]), k_act,
+                a = sac.act(learner, self.scale_obs(es.obs[:E]), k_act, False)
+            if evaluate:  # `evaluate`'s deterministic actions, of the round's starting policy
+                a = jnp.concatenate([a, sac.act(start.sac, self.scale_obs(es.obs[E:]), k_act,
                                                 True)])
             nxt = jax.vmap(env.step)(es, a)
             hit = hit | (nxt.info["success"][E:] > 0)
@@ -346,8 +374,28 @@ class Program:
 
         init = (es, jnp.zeros((E,), bool), jnp.zeros((E,), jnp.int32),
                 jnp.full((E,), -1, jnp.int32), jnp.zeros((n_eval,), bool))
-        (es, reached, _, first, hit), (raw, ag, goal, act, jumped) = jax.lax.scan(
-            step, init, (jax.random.split(k_roll, T), jnp.arange(T, dtype=jnp.int32)))
+        xs = (jax.random.split(k_roll, T), jnp.arange(T, dtype=jnp.int32))
+        sac_metrics = {}
+        if not updates:
+            carry, recs = jax.lax.scan(lambda c, x: step(c, x, start.sac), init, xs)
+        else:
+            c, k = interleave_chunk(updates, T, self.sac_config.period)
+
+            def chunk(carry, xs):  # c env steps, then k SAC updates
+                inner, st = carry
+                recs = []
+                for i in range(c):
+                    inner, rec = step(inner, jax.tree.map(lambda x: x[i], xs), st.sac)
+                    recs.append(rec)
+                st, m, cm = self._sac_blocks(st, k)
+                return (inner, st), (jax.tree.map(lambda *r: jnp.stack(r), *recs), (m, cm))
+
+            (carry, state), (recs, (m, cm)) = jax.lax.scan(
+                chunk, (init, state.replace(rng=jax.random.fold_in(state.rng, 1))),
+                jax.tree.map(lambda x: x.reshape(T // c, c, *x.shape[1:]), xs))
+            recs = jax.tree.map(lambda x: x.reshape(T, *x.shape[2:]), recs)
+            sac_metrics = self._sac_summary(state.hp.gamma, m, cm)
+        (es, reached, _, first, hit), (raw, ag, goal, act, jumped) = carry, recs
         eval_metrics = {}
         if evaluate:
             eval_metrics = self._eval_metrics(state, hit, es.info["achieved_goal"][E:])
@@ -394,6 +442,7 @@ class Program:
             "train/nan_actions": jnp.sum(es.metrics["nan_actions"]),
             "train/cut_episodes": jnp.sum((cut < T).astype(jnp.float32)),
             **eval_metrics,
+            **sac_metrics,
         }
         return state, metrics
 
@@ -412,6 +461,11 @@ class Program:
         """n SAC updates (rounded up to the actor/target period), each on a fresh mixed
         main/post-success batch with f_φ-shaped (or sparse) rewards; a curriculum that
         `learns_values` learns from each block's batches right after SAC's update."""
+        state, metrics, cmetrics = self._sac_blocks(state, n)
+        return state, self._sac_summary(state.hp.gamma, metrics, cmetrics)
+
+    def _sac_blocks(self, state: TrainState, n: int) -> tuple[TrainState, dict, dict]:
+        """`sac_updates` with its metrics per block of one period, unreduced [blocks]."""
         cfg = self.config
         period = self.sac_config.period
         n_post = int(round(cfg.post_frac * cfg.batch_size))
@@ -457,13 +511,19 @@ class Program:
         steps = -(-n // period)
         state, (metrics, cmetrics) = jax.lax.scan(body, state.replace(rng=rng),
                                                   jax.random.split(key, steps))
+        return state, metrics, cmetrics
+
+    @staticmethod
+    def _sac_summary(gamma: jax.Array, metrics: dict, cmetrics: dict) -> dict:
+        """The SAC (and curriculum learner) metrics of `_sac_blocks` calls [..., blocks]:
+        means over every block, the rewards' extremes and the band of returns they allow."""
         out = {f"sac/{k}": jnp.mean(v) for k, v in metrics.items()}
         out.update({k: jnp.mean(v) for k, v in cmetrics.items()})
         out["sac/reward_max"] = jnp.max(metrics["reward_max"])
         out["sac/reward_min"] = jnp.min(metrics["reward_min"])
         out["sac/q_band_low"], out["sac/q_band_high"] = sac.return_band(
-            out["sac/reward_min"], out["sac/reward_max"], state.hp.gamma)
-        return state, out
+            out["sac/reward_min"], out["sac/reward_max"], gamma)
+        return out
 
     def potential_block(self, state: TrainState, n: int) -> tuple[TrainState, dict]:
         """n f_φ steps on B_f, then the reward statistics from what those steps saw: f on each
@@ -550,9 +610,10 @@ def _round(state, plan: Schedule, propose, collect, sac_updates, potential_block
     if plan.propose:
         state, m = propose(state)
         metrics.update(m)
-    state, m = collect(state, plan.random_actions, plan.evaluate_in_collect)
+    state, m = collect(state, plan.random_actions, plan.evaluate_in_collect,
+                       plan.sac_updates if plan.sac_in_collect else 0)
     metrics.update(m)
-    if plan.sac_updates:
+    if plan.sac_updates and not plan.sac_in_collect:
         state, m = sac_updates(state, plan.sac_updates)
         metrics.update(m)
     if plan.f_steps:
@@ -615,11 +676,9 @@ class Runner:
                 else (lambda f: f))
         p = program
         self._propose = jax.jit(wrap(p.propose), donate_argnums=0)
-        self._collect = {
-            (flag, ev): jax.jit(wrap(functools.partial(p.collect, random_actions=flag,
-                                                       evaluate=ev)), donate_argnums=0)
-            for flag in (False, True) for ev in (False, True)
-        }
+        self._collect = functools.lru_cache(maxsize=None)(
+            lambda flag, ev, n: jax.jit(wrap(functools.partial(
+                p.collect, random_actions=flag, evaluate=ev, updates=n)), donate_argnums=0))
         self._sac = functools.lru_cache(maxsize=None)(
             lambda n: jax.jit(wrap(functools.partial(p.sac_updates, n=n)), donate_argnums=0))
         self._f = functools.lru_cache(maxsize=None)(
@@ -632,7 +691,7 @@ class Runner:
         self.init = jax.jit(wrap(p.init), out_shardings=placement)
 
     def train_round(self, state: TrainState, plan: Schedule) -> tuple[TrainState, dict]:
-        return _round(state, plan, self._propose, lambda s, r, ev: self._collect[r, ev](s),
+        return _round(state, plan, self._propose, lambda s, r, ev, n: self._collect(r, ev, n)(s),
                       lambda s, n: self._sac(n)(s), lambda s, n: self._f(n)(s), self._cnml,
                       self._eval)
 
@@ -641,9 +700,12 @@ class Runner:
 
     def pieces(self, sac_updates: int, f_steps: int) -> dict[str, Callable]:
         """The jitted pieces of a round by name, each state -> (state, metrics) with the state
-        donated: what a benchmark or a profiler times one at a time."""
-        return {"propose": self._propose, "collect_random": self._collect[True, False],
-                "collect": self._collect[False, False],
-                "collect_evaluate": self._collect[False, True], "sac": self._sac(sac_updates),
+        donated: what a benchmark or a profiler times one at a time. With
+        `interleave_updates` the collects make the `sac_updates` inside."""
+        inside = sac_updates if self.program.config.interleave_updates else 0
+        return {"propose": self._propose, "collect_random": self._collect(True, False, 0),
+                "collect": self._collect(False, False, inside),
+                "collect_evaluate": self._collect(False, True, inside),
+                "sac": self._sac(sac_updates),
                 "f_phi": self._f(f_steps), "cnml_epoch": self._cnml,
                 "evaluate": lambda s: (s, self._eval(s))}

@@ -18,6 +18,7 @@ from outpace_jax.trainer import horizon, schedule
     dict(env="PointUMaze", preset="official", num_envs=30, eval_every=2000),  # > 1 per round
     dict(env="PointUMaze", preset="official", num_envs=3, eval_every=2000,
          eval_with_collect=True),
+    dict(env="PointUMaze", preset="official", num_envs=4, interleave_updates=True),
 ])
 def test_calls_per_round_equal_the_schedule_counted_over_rounds(kw):
     """Per-round weights = the calls `trainer.schedule` makes, averaged over 600 rounds after
@@ -30,7 +31,7 @@ def test_calls_per_round_equal_the_schedule_counted_over_rounds(kw):
         "propose": np.mean([s.propose for s in rounds]),
         "collect": np.mean([not (s.random_actions or s.evaluate_in_collect) for s in rounds]),
         "collect_evaluate": np.mean([s.evaluate_in_collect for s in rounds]),
-        "sac": np.mean([s.sac_updates > 0 for s in rounds]),
+        "sac": np.mean([s.sac_updates > 0 and not s.sac_in_collect for s in rounds]),
         "f_phi": np.mean([s.f_steps for s in rounds]) / cfg.f_steps,
         "cnml_epoch": np.mean([s.cnml_epochs for s in rounds]),
         "evaluate": np.mean([s.evaluate for s in rounds]),

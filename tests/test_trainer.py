@@ -358,8 +358,8 @@ def test_evaluation_inside_collect_is_the_evaluation_and_leaves_training_alone(r
     start = jax.device_get(state)
     ev = jax.device_get(runner.evaluate(state))
     # the runner's own programs (they donate their input: each gets a copy)
-    plain, m_plain = jax.device_get(runner._collect[False, False](jax.device_put(start)))
-    fused, m_fused = jax.device_get(runner._collect[False, True](jax.device_put(start)))
+    plain, m_plain = jax.device_get(runner._collect(False, False, 0)(jax.device_put(start)))
+    fused, m_fused = jax.device_get(runner._collect(False, True, 0)(jax.device_put(start)))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(fused), strict=True):
         np.testing.assert_array_equal(a, b)
     assert set(m_fused) == set(m_plain) | set(ev)
