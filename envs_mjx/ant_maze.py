@@ -86,7 +86,7 @@ import mujoco
 from mujoco import mjx
 
 from envs_mjx.base import GoalEnv, GoalEnvSpec, State, check_solver, register, select
-from envs_mjx.maze_layout import U_MAZE, MazeLayout
+from envs_mjx.maze_layout import U_MAZE, MazeLayout, OnMaze
 
 __all__ = [
     "AntUMazeConfig",
@@ -239,10 +239,10 @@ def ant_maze_xml(config: AntUMazeConfig = AntUMazeConfig()) -> str:
 """
 
 
-class AntUMaze(GoalEnv):
+class AntUMaze(OnMaze, GoalEnv):
     """The ant U maze as a `GoalEnv` (module docstring has the model and the choices)."""
 
-    layout: MazeLayout = U_LAYOUT  # the point mazes' U, so maps and free-space tests are shared
+    layout: MazeLayout = U_LAYOUT  # the point mazes' U (`OnMaze`: maps, free-space tests)
 
     def __init__(self, config: AntUMazeConfig = AntUMazeConfig()):
         self.config = config
@@ -269,12 +269,6 @@ class AntUMaze(GoalEnv):
             action_low=(-1.0,) * self.mj_model.nu,
             action_high=(1.0,) * self.mj_model.nu,
         )
-
-    # ---- maze extras ------------------------------------------------------------------------
-    def is_free(self, xy: jax.Array, margin: float = 0.0) -> jax.Array:
-        """xy: [..., 2] → bool [...]: in the U maze's free space, ≥ margin (max-norm) from every
-        wall (the point mazes' test, on the same layout)."""
-        return self.layout.is_free(xy, margin)
 
     # ---- physics ------------------------------------------------------------------------------
     def _reset_physics(self, rng: jax.Array) -> tuple[Any, jax.Array, jax.Array]:

@@ -31,6 +31,7 @@ __all__ = [
     "SPIRAL_MAZE",
     "WallLines",
     "MjxWalls",
+    "OnMaze",
 ]
 
 CELL = 4.0
@@ -246,3 +247,15 @@ class MazeLayout:
             boxes=np.asarray(boxes, np.float32).reshape(-1, 4),
             interior=tuple(float(v) for v in interior),
         )
+
+
+class OnMaze:
+    """What an env on a `MazeLayout` (its `layout`) answers about its free space: the point
+    mazes and the ant's U maze share it, and with it the maps, the free-space curricula and the
+    corridor probes."""
+
+    layout: MazeLayout
+
+    def is_free(self, xy: jnp.ndarray, margin: float = 0.0) -> jnp.ndarray:
+        """xy: [..., 2] → bool [...]: in free space, ≥ margin (max-norm) from every wall."""
+        return self.layout.is_free(xy, margin)

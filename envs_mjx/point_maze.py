@@ -65,7 +65,7 @@ import mujoco
 from mujoco import mjx
 
 from envs_mjx import base
-from envs_mjx.maze_layout import LAYOUTS, MazeLayout
+from envs_mjx.maze_layout import LAYOUTS, MazeLayout, OnMaze
 
 __all__ = ["PointMazeConfig", "PointMazeEnv", "MAZES", "REFERENCE_PHYSICS", "build_mjcf"]
 
@@ -208,7 +208,7 @@ def build_mjcf(layout: MazeLayout, cfg: PointMazeConfig) -> str:
 """
 
 
-class PointMazeEnv(base.GoalEnv):
+class PointMazeEnv(OnMaze, base.GoalEnv):
     """A point maze as a `GoalEnv`; build with `envs_mjx.make("PointUMaze", **overrides)`."""
 
     def __init__(self, name: str, config: PointMazeConfig = PointMazeConfig()):
@@ -244,11 +244,6 @@ class PointMazeEnv(base.GoalEnv):
         self._line_normal = jnp.asarray(lines.normal)
         self._line_tangent = jnp.asarray(lines.tangent)
         self._line_half = float(lines.half_length)
-
-    # ---- maze extras ------------------------------------------------------------------------
-    def is_free(self, xy: jax.Array, margin: float = 0.0) -> jax.Array:
-        """xy: [..., 2] → bool [...]: in free space, ≥ margin (max-norm) from every wall."""
-        return self.layout.is_free(xy, margin)
 
     @property
     def dt(self) -> float:

@@ -95,9 +95,10 @@ def band_exit(rows: list[dict], run: int = BAND_RUN) -> int | None:
     entropy bonus, so a Q mean slightly above it can be healthy where α·H is large against the
     rewards (critics.png tells the two apart). None if there is no such run, or the rows hold
     no Q metrics."""
-    above = [r.get("sac/q_mean", "") != "" and r.get("sac/q_band_high", "") != ""
-             and float(r["sac/q_mean"]) > float(r["sac/q_band_high"]) for r in rows]
-    inside = [r.get("sac/q_mean", "") != "" and not a for r, a in zip(rows, above, strict=True)]
+    has_q = [r.get("sac/q_mean", "") != "" and r.get("sac/q_band_high", "") != "" for r in rows]
+    above = [h and float(r["sac/q_mean"]) > float(r["sac/q_band_high"])
+             for r, h in zip(rows, has_q, strict=True)]
+    inside = [h and not a for h, a in zip(has_q, above, strict=True)]
     if True not in inside:
         return None
     for i in range(inside.index(True), len(rows) - run + 1):

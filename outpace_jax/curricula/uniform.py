@@ -2,8 +2,8 @@
 
 Free space: the mazes' free cells (`is_free` of the point mazes and of the ant's U maze), at
 least `FREE_MARGIN` from a wall (the OUTPACE reference's uniform feasible-goal sampler keeps 0.5
-from the walls); elsewhere (Sawyer) the goal box, intersected
-with the env's per-episode goal clip (push goals stay on the table). Fixed shapes under jit:
+from the walls); elsewhere (Sawyer) the goal box, intersected with the env's per-episode goal
+clip (push goals stay on the table). Fixed shapes under jit:
 `DRAWS_PER_GOAL` × K uniform draws in the box, K of the free ones picked uniformly (a draw
 that is not free is never picked unless no draw is free, which the mazes' free fractions make
 vanishingly unlikely: ≥ 1/3 free per draw, 64 draws per goal). Episodes use the proposed
