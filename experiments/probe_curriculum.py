@@ -43,7 +43,7 @@ import numpy as np
 
 import envs_mjx
 from envs_mjx.maze_layout import MazeLayout
-from experiments.plot import load_records
+from experiments.records import load_records
 from experiments.report import member_dirs
 from experiments.sweep import init_members
 from outpace_jax import checkpoint, cnml, curriculum, potential, replay

@@ -28,7 +28,8 @@ import warnings
 
 import numpy as np
 
-from experiments.plot import curriculum_panels, env_map, evaluations, load_records, logged_goals
+from experiments.plot import curriculum_panels, env_map
+from experiments.records import evaluations, load_records, logged_goals
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
            "train/goal_to_final", "train/goal_to_final_min", "train/touched_final",

@@ -7,7 +7,7 @@ all visible devices. A grid over structural fields (network sizes, env, num_envs
 sequence of such programs. Writes one run directory per member (its logs, its `config.json`
 and its setting in `hparams.json`), `summary.csv`/`summary.md` (final success, steps to 0.9,
 wall-clock over every call of a resumed sweep, failed members), `curves.png` (mean ± std over
-seeds per setting) and `sweep.json` (the flags), from which `--resume DIR
+seeds per setting; where matplotlib is installed) and `sweep.json` (the flags), from which `--resume DIR
 [--total-env-steps N]` continues the sweep from its latest checkpoint.
 
 Across processes (hosts), the same command on every process plus
@@ -292,14 +292,9 @@ def _gathered(tree, name: str, timeout_s: int) -> dict:
 
 
 def aggregate(out: str, rows: list[dict]) -> None:
-    """summary.csv, summary.md and curves.png (mean ± std over seeds per setting)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from experiments.plot import evaluations, load_records
-
+    """summary.csv, summary.md and curves.png (mean ± std over seeds per setting); the curves
+    only where matplotlib is installed (a compute node may lack it; `experiments.report`
+    draws them from the member files anywhere)."""
     keys = ["member", "setting", "seed", "final_success", "steps_to_0.9", "wall_s", "failed"]
     with open(os.path.join(out, "summary.csv"), "w") as f:
         f.write(",".join(keys) + "\n")
@@ -309,6 +304,16 @@ def aggregate(out: str, rows: list[dict]) -> None:
     lines += ["| " + " | ".join(str(r[k]) for k in keys) + " |" for r in rows]
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
+    try:
+        import matplotlib
+    except ImportError:
+        print(f"curves.png not drawn: matplotlib is not installed ({out})")
+        return
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments.records import evaluations, load_records
+
     fig, ax = plt.subplots(figsize=(6, 4))
     for setting in dict.fromkeys(r["setting"] for r in rows):
         curves = []

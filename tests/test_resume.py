@@ -276,7 +276,7 @@ def test_sweep_with_evaluations_inside_collect_matches_the_default(tmp_path):
     env steps of the policy it measured, and the summary's steps to 0.9 and final success the
     same."""
     from experiments import sweep as sweep_cli
-    from experiments.plot import evaluations, load_records
+    from experiments.records import evaluations, load_records
     from tests.test_trainer import TINY
 
     per_round = TINY.num_envs * 100

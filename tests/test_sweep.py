@@ -106,3 +106,35 @@ def test_member_equals_same_seed_alone():
     for k in m_solo:
         np.testing.assert_allclose(np.asarray(m[k])[i], np.asarray(m_solo[k]), rtol=1e-4,
                                    atol=1e-5, err_msg=k)
+
+
+def test_aggregate_writes_summaries_and_draws_curves_only_with_matplotlib(tmp_path, monkeypatch,
+                                                                          capsys):
+    import json
+    import sys
+
+    from experiments import sweep as sweep_cli
+
+    rows = []
+    for i, succ in enumerate(([0.0, 0.5, 1.0], [0.0, 0.0, 0.9])):
+        d = tmp_path / f"00{i}_default_s{i}"
+        d.mkdir()
+        with open(d / "metrics.jsonl", "w") as f:
+            for k, p in enumerate(succ):
+                f.write(json.dumps({"env_steps": 1000 * k, "eval/success_rate": p}) + "\n")
+        rows.append({"member": d.name, "setting": "default", "seed": i, "final_success": succ[-1],
+                     "steps_to_0.9": 2000, "wall_s": 1.0, "failed": False, "dir": str(d)})
+    with_plots, without = tmp_path / "with", tmp_path / "without"
+    with_plots.mkdir()
+    without.mkdir()
+    sweep_cli.aggregate(str(with_plots), rows)
+    assert (with_plots / "curves.png").stat().st_size > 0
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # `import matplotlib` now raises
+    sweep_cli.aggregate(str(without), rows)
+    assert not (without / "curves.png").exists()
+    assert "matplotlib is not installed" in capsys.readouterr().out
+    lines = (without / "summary.csv").read_text().splitlines()
+    assert lines[0] == "member,setting,seed,final_success,steps_to_0.9,wall_s,failed"
+    assert lines[1:] == ["000_default_s0,default,0,1.0,2000,1.0,False",
+                         "001_default_s1,default,1,0.9,2000,1.0,False"]
+    assert (without / "summary.md").read_text() == (with_plots / "summary.md").read_text()
