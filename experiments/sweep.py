@@ -7,8 +7,8 @@ all visible devices. A grid over structural fields (network sizes, env, num_envs
 sequence of such programs. Writes one run directory per member (its logs, its `config.json`
 and its setting in `hparams.json`), `summary.csv`/`summary.md` (final success, steps to 0.9,
 wall-clock over every call of a resumed sweep, failed members), `curves.png` (mean ± std over
-seeds per setting; where matplotlib is installed) and `sweep.json` (the flags), from which `--resume DIR
-[--total-env-steps N]` continues the sweep from its latest checkpoint.
+seeds per setting; where matplotlib is installed) and `sweep.json` (the flags), from which
+`--resume DIR [--total-env-steps N]` continues the sweep from its latest checkpoint.
 
 Across processes (hosts), the same command on every process plus
 `--coordinator HOST:PORT --num-processes N --process-id I` (or `--distributed`, which takes
