@@ -17,6 +17,7 @@ __all__ = [
     "candidate_states",
     "episode_goals",
     "explore_goals",
+    "match_states",
     "outcome_examples",
     "pool_add",
     "pool_init",
@@ -142,14 +143,15 @@ def goal_costs(p_cand: jax.Array, v_cand: jax.Array, p_goals: jax.Array, L: jax.
     return jnp.broadcast_to(term - weight * v, (k, n))
 
 
-def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: str
-                  ) -> tuple[jax.Array, jax.Array]:
+def match_states(cost: jax.Array, valid: jax.Array, method: str
+                 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Trajectory-level matching (reference graph: each trajectory used at most once).
 
-    cost: [K, P, S] cost of state s of trajectory p for goal k; states: [P, S, G];
-    valid: [P] which pool slots hold a trajectory. Returns (goals [K, G], total cost).
-    When fewer than K trajectories are valid, the surplus goals take the cheapest states of
-    the valid ones (a trajectory may then serve twice).
+    cost: [K, P, S] cost of state s of trajectory p for goal k; valid: [P] which pool slots
+    hold a trajectory. Returns (trajectory [K], state [K], total cost []): goal k takes state
+    `state[k]` of trajectory `trajectory[k]`. When fewer than K trajectories are valid, the
+    surplus goals take the cheapest states of the valid ones (a trajectory may then serve
+    twice).
     """
     k = cost.shape[0]
     # Empty slots get +inf: forbidden for the matchers (a finite sentinel would set their scale).
@@ -158,8 +160,16 @@ def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: 
     traj = matching.assign(traj_cost, method=method).cols
     # Goals matched to empty slots fall back to their cheapest valid trajectory.
     traj = jnp.where(valid[traj], traj, jnp.argmin(traj_cost, axis=-1))
-    s = best_s[jnp.arange(k), traj]
-    return states[traj, s], jnp.sum(traj_cost[jnp.arange(k), traj])
+    rows = jnp.arange(k)
+    return traj, best_s[rows, traj], jnp.sum(traj_cost[rows, traj])
+
+
+def propose_goals(cost: jax.Array, states: jax.Array, valid: jax.Array, method: str
+                  ) -> tuple[jax.Array, jax.Array]:
+    """The states `match_states` picks: (goals [K, G], total cost []); states: [P, S, G], the
+    other arguments as there."""
+    traj, s, total = match_states(cost, valid, method)
+    return states[traj, s], total
 
 
 def episode_goals(rng: jax.Array, goals: jax.Array, n: int, noise: jax.Array,

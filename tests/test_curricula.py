@@ -179,6 +179,55 @@ def test_outpace_propose_unchanged(base_states):
     assert not np.array_equal(np.asarray(got_state.goals), np.asarray(state.goals))
 
 
+def test_outpace_diagnostics_describe_the_matched_states(base_states):
+    """The proposal's diagnostics against numpy on the same pool: the pool's size, its
+    candidates' nearest approach to the final goal, and p and v of the states the goals were
+    taken from (found by searching the candidates for each goal) against the valid maxima;
+    p and v recomputed as the proposal computes them (same keys)."""
+    prog = Program(TINY)
+    state = jax.device_put(base_states[1])
+    got_state, m = jax.jit(prog.propose)(state)
+    m = jax.device_get(m)
+    ag, valid = np.asarray(state.pool.ag, np.float64), np.asarray(state.pool.valid)
+    T = prog.T
+    idx = list(range(T // 2, T + 1, prog.candidate_stride))
+    idx += [] if idx[-1] == T else [T]
+    cand = ag[:, idx]  # [P, S, G]
+    final = np.asarray(prog.env.final_goal, np.float64)
+    dist = np.linalg.norm(cand - final, axis=-1)
+    assert m["curriculum/pool_size"] == valid.sum() == 6
+    np.testing.assert_allclose(m["curriculum/pool_to_final_min"], dist[valid].min(), rtol=1e-5)
+
+    _, k1, k2 = jax.random.split(state.rng, 3)
+    flat = jnp.asarray(cand.reshape(-1, cand.shape[-1]), jnp.float32)
+    goals_plus = state.outcomes[
+        jax.random.choice(k1, state.outcomes.shape[0], (prog.config.num_goals,), replace=False)]
+    p = np.asarray(prog.p_cnml(state, jnp.concatenate([flat, goals_plus]), k2))[: len(flat)]
+    start = jnp.broadcast_to(state.pool.ag[:, :1], cand.shape).reshape(flat.shape)
+    v = -potential.value(state.potential, prog.scale_goal(start), prog.scale_goal(flat))
+    v = np.asarray(v + potential.value(state.potential, prog.scale_goal(flat),
+                                       prog.scale_goal(flat)))  # TINY: the paper's form
+    p, v = p.reshape(dist.shape), v.reshape(dist.shape)
+    where = []
+    for g in np.asarray(got_state.goals, np.float64):
+        hit = np.argwhere(np.all(np.abs(cand - g) < 1e-6, axis=-1) & valid[:, None])
+        assert len(hit), f"goal {g} is no valid candidate"
+        where.append(hit[0])
+    pk, sk = np.asarray(where).T
+    np.testing.assert_allclose(m["curriculum/goal_p"], p[pk, sk].mean(), rtol=1e-5)
+    np.testing.assert_allclose(m["curriculum/goal_v"], v[pk, sk].mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m["curriculum/candidate_p_max"], p[valid].max(), rtol=1e-5)
+    np.testing.assert_allclose(m["curriculum/candidate_v_max"], v[valid].max(), rtol=1e-5)
+    # An empty pool: the old goals stay and every diagnostic is 0 (finite: a sweep would mark
+    # a non-finite metric as a failed member).
+    empty = state.replace(pool=state.pool.replace(valid=jnp.zeros_like(state.pool.valid)))
+    kept, m0 = jax.device_get(jax.jit(prog.propose)(empty))
+    np.testing.assert_array_equal(kept.goals, np.asarray(state.goals))
+    assert {k: float(v) for k, v in m0.items() if k != "curriculum/cost"} == dict.fromkeys(
+        ["curriculum/pool_size", "curriculum/pool_to_final_min", "curriculum/goal_p",
+         "curriculum/candidate_p_max", "curriculum/goal_v", "curriculum/candidate_v_max"], 0.0)
+
+
 # ---- none ------------------------------------------------------------------------------------
 def test_none_collects_on_the_final_goal(base_states):
     prog, state = with_curriculum(base_states[0], "none")

@@ -120,6 +120,12 @@ def test_propose_goals_matches_bruteforce():
     np.testing.assert_allclose(float(total), best[0], rtol=1e-5)
     want = np.stack([states[p, cost[k, p].argmin()] for k, p in enumerate(best[1])])
     np.testing.assert_allclose(np.asarray(goals), want)
+    traj, step, total2 = curriculum.match_states(jnp.asarray(cost), jnp.asarray(valid),
+                                                 "hungarian")
+    np.testing.assert_array_equal(np.asarray(traj), best[1])
+    np.testing.assert_array_equal(np.asarray(step), [cost[k, p].argmin()
+                                                     for k, p in enumerate(best[1])])
+    assert float(total2) == float(total)
     # scipy on the trajectory-level matrix agrees
     traj = np.where(valid[None], cost.min(-1), 1e6)
     r, c = linear_sum_assignment(traj)

@@ -54,14 +54,46 @@ class Outpace(Curriculum):
             w = state.pool.valid.astype(jnp.float32)[:, None]
             s0 = jnp.sum(state.pool.ag[:, 0] * w, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
             v_goals = v_of(jnp.broadcast_to(s0, goals_plus.shape), goals_plus)
-        cost = curriculum.goal_costs(p_cand, v_of(start, flat), p_goals, state.hp.L,
+        v_cand = v_of(start, flat)
+        cost = curriculum.goal_costs(p_cand, v_cand, p_goals, state.hp.L,
                                      cost=cfg.cost, form=cfg.cost_form,
                                      f_scale=program.c.max_dis * (1.0 - state.hp.gamma),
                                      c=state.hp.guidance_c, v_goals=v_goals)
-        goals, total = curriculum.propose_goals(cost.reshape(cfg.num_goals, P, S), states,
-                                                state.pool.valid, cfg.matcher)
+        traj, step, total = curriculum.match_states(cost.reshape(cfg.num_goals, P, S),
+                                                    state.pool.valid, cfg.matcher)
+        goals = states[traj, step]
         # Until a trajectory has moved there is nothing to propose: keep the old goals.
         any_valid = jnp.any(state.pool.valid)
         goals = jnp.where(any_valid, goals, state.goals)
         total = jnp.where(any_valid, total, 0.0)  # all-+inf costs otherwise
-        return state.replace(goals=goals, rng=rng), {"curriculum/cost": total}
+        metrics = {"curriculum/cost": total,
+                   **_diagnostics(program, states, state.pool.valid, p_cand.reshape(P, S),
+                                  v_cand.reshape(P, S), traj, step)}
+        return state.replace(goals=goals, rng=rng), metrics
+
+
+def _diagnostics(program: Program, states: jax.Array, valid: jax.Array, p: jax.Array,
+                 v: jax.Array, traj: jax.Array, step: jax.Array) -> dict:
+    """What a proposal chose from, so that a run's log tells why its goals moved or fell back:
+    the pool's size and how near to the final goal its candidates get, and the CNML term p
+    (p_CNML(e=1|s)) and the temporal distance v from the trajectory's start (the cost's, before
+    the official form's min-max scaling) of the matched states against the best of all valid
+    candidates. states [P, S, G]; valid [P]; p, v [P, S];
+    traj, step [K] (`curriculum.match_states`). All 0 while no trajectory is valid (pool_size
+    0): a non-finite metric marks a sweep member failed."""
+    ok = jnp.broadcast_to(valid[:, None], p.shape)
+    any_valid = jnp.any(valid)
+    to_final = jnp.linalg.norm(states - program.env.final_goal[None, None], axis=-1)
+
+    def over_valid(x: jax.Array, reduce, fill: float) -> jax.Array:
+        return jnp.where(any_valid, reduce(jnp.where(ok, x, fill)), 0.0)
+
+    def matched(x: jax.Array) -> jax.Array:
+        return jnp.where(any_valid, jnp.mean(x[traj, step]), 0.0)
+
+    return {"curriculum/pool_size": jnp.sum(valid).astype(jnp.float32),
+            "curriculum/pool_to_final_min": over_valid(to_final, jnp.min, jnp.inf),
+            "curriculum/goal_p": matched(p),
+            "curriculum/candidate_p_max": over_valid(p, jnp.max, -jnp.inf),
+            "curriculum/goal_v": matched(v),
+            "curriculum/candidate_v_max": over_valid(v, jnp.max, -jnp.inf)}
