@@ -78,9 +78,9 @@ def _diagnostics(program: Program, states: jax.Array, valid: jax.Array, p: jax.A
     the pool's size and how near to the final goal its candidates get, and the CNML term p
     (p_CNML(e=1|s)) and the temporal distance v from the trajectory's start (the cost's, before
     the official form's min-max scaling) of the matched states against the best of all valid
-    candidates. states [P, S, G]; valid [P]; p, v [P, S];
-    traj, step [K] (`curriculum.match_states`). All 0 while no trajectory is valid (pool_size
-    0): a non-finite metric marks a sweep member failed."""
+    candidates. states [P, S, G]; valid [P]; p, v [P, S]; traj, step [K]
+    (`curriculum.match_states`). All 0 while no trajectory is valid (pool_size 0): a
+    non-finite metric marks a sweep member failed."""
     ok = jnp.broadcast_to(valid[:, None], p.shape)
     any_valid = jnp.any(valid)
     to_final = jnp.linalg.norm(states - program.env.final_goal[None, None], axis=-1)
