@@ -9,7 +9,7 @@ OUT_DIR:
 - summary.md: per seed the env steps at which eval success first reached 0.9, the last
   evaluation's success, the mean success over the last 10% of the run's env steps, the first
   evaluation with the critics' Q mean above the band of returns, env steps and wall-clock;
-  then the median over seeds;
+  then the median over seeds and the median round's time and member env steps/s;
 - curves.png: eval success and curriculum distance to the final goal (paper Fig. 4), mean ±
   standard error over seeds;
 - critics.png: each seed's Q mean against the top of the band of returns (where a critic
@@ -36,7 +36,9 @@ COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/
            "train/curriculum_success", "sac/q_mean", "sac/q_band_low",
            "sac/q_band_high", "sac/reward_mean", "sac/reward_max", "sac/pos_main",
            "sac/pos_post", "sac/pos_relabelled", "sac/alpha", "sac/entropy", "f/stat_max",
-           "f/stat_std", "f/wasserstein")
+           "f/stat_std", "f/wasserstein", "curriculum/pool_size", "curriculum/pool_to_final_min",
+           "curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/goal_v",
+           "curriculum/candidate_v_max")
 
 # The two panels of every curve figure: column, axis label.
 PANELS = (("eval/success_rate", "eval success rate"),
@@ -108,6 +110,25 @@ def band_exit(rows: list[dict], run: int = BAND_RUN) -> int | None:
     return None
 
 
+def round_time(records: list[dict]) -> tuple[float, int] | None:
+    """(median seconds, env steps per member) of a member's rounds, from consecutive rounds'
+    wall_s and env_steps in its `load_records` (a sweep logs the program's clock, the same for
+    every member). The median leaves out the first round's compilation and a resumed call's
+    reload. None with fewer than two rounds, or rounds of differing env steps."""
+    rounds, seen = [], set()
+    for r in records:  # a round's first record (a log may add its evaluation as another)
+        if not r.get("final") and "wall_s" in r and r["env_steps"] not in seen:
+            seen.add(r["env_steps"])
+            rounds.append(r)
+    if len(rounds) < 2:
+        return None
+    dt = np.diff([float(r["wall_s"]) for r in rounds])
+    ds = set(np.diff([int(r["env_steps"]) for r in rounds]).tolist())
+    if len(ds) != 1:
+        return None
+    return float(np.median(dt)), ds.pop()
+
+
 def median_steps(steps: list[int | None]) -> float:
     """Median over seeds of the steps to 0.9. A seed that never reached it counts as beyond its
     budget (+inf), so the median is inf when half the seeds or more never did; nan for none."""
@@ -139,8 +160,10 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
     table = []
     curves = {}
     goals = {}
+    timing = None
     for m in members:
         records = load_records(os.path.join(sweep_dir, m))
+        timing = timing or round_time(records)
         goals[m] = logged_goals(records)
         rows = member_rows(records)
         if not rows:
@@ -168,6 +191,11 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
               f"{t['wall_s']} |" for t in table]
     lines += ["", f"Seeds reaching 0.9: {len(reached)} / {len(table)}; median steps to 0.9: "
               + (f"{med:,.0f}" if np.isfinite(med) else "not reached by half the seeds")]
+    if timing:
+        sec, per = timing
+        lines += ["", f"Median round: {sec:.2f} s for {per:,} env steps per member, "
+                  f"{len(members) * per / sec:,.0f} member env steps/s over {len(members)} "
+                  "members (the sweep's clock, compilation and reloads left out)."]
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     _plot(curves, os.path.join(out, "curves.png"), label)

@@ -53,6 +53,21 @@ def test_report_write_tables_a_sweep(tmp_path):
     assert not (tmp_path / "out" / "critics.png").exists()
     text = (tmp_path / "out" / "summary.md").read_text()
     assert "Seeds reaching 0.9: 1 / 2" in text and "not reached by half the seeds" in text
+    # rounds 1 s apart, 1,000 env steps per member each, 2 members
+    assert "Median round: 1.00 s for 1,000 env steps per member, 2,000 member env steps/s " \
+           "over 2 members" in text
+
+
+def test_round_time_is_the_median_round_of_the_program_clock():
+    rec = lambda s, w, **k: {"env_steps": s, "wall_s": w, **k}  # noqa: E731
+    # compilation before the first round's end, a resume's reload between 3,000 and 4,000,
+    # an evaluation logged as a record of its own, and the run's final evaluation
+    records = [rec(1000, 40.0), rec(2000, 42.5), rec(2000, 42.7, **{"eval/success_rate": 0}),
+               rec(3000, 45.0), rec(4000, 90.0), rec(5000, 92.5),
+               rec(5000, 99.0, final=True, **{"eval/success_rate": 0})]
+    assert report.round_time(records) == (2.5, 1000)  # Δ wall: 2.5, 2.5, 45, 2.5
+    assert report.round_time(records[:1]) is None
+    assert report.round_time([rec(1000, 1.0), rec(2000, 2.0), rec(4000, 3.0)]) is None
 
 
 def test_member_rows_place_evaluations_at_the_evaluated_policy():
