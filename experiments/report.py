@@ -5,7 +5,7 @@ OUT_DIR:
 - one CSV per member (<member>.csv) with a row per evaluation: env_steps, eval/success_rate, the
   curriculum's distance to the final goal, and what tells a healthy critic from a diverging one
   (Q against the band [r_min, r_max] / (1 − γ), the rewards' range and where positive rewards
-  come from, f_φ's statistics);
+  come from, f_φ's statistics) and what OUTPACE's proposals chose from (`curriculum/*`);
 - summary.md: per seed the env steps at which eval success first reached 0.9, the last
   evaluation's success, the mean success over the last 10% of the run's env steps, the first
   evaluation with the critics' Q mean above the band of returns, env steps and wall-clock;
