@@ -20,8 +20,10 @@ retrains it with its negatives drawn equally often from every visited 1 × 1 cel
 space instead of uniformly over the main buffer (a pile-up of visits then no longer lowers p).
 `--history 25000` prints only, per window of that many env steps, where the rounds' curriculum
 goals stood along the corridor, so that a curriculum that advances and falls back shows as
-such; it reads the member's metrics.jsonl and config.json alone (no checkpoint needed, so it
-also works on a running sweep).
+such, with the proposals' own account where the run logged it (the matched states' p_CNML,
+the best candidate's, and the pool's nearest approach to the final goal); it reads the member's
+metrics.jsonl and config.json alone (no checkpoint needed, so it also works on a running
+sweep).
 `--rewards` prints instead where SAC's positive rewards come from: on main-buffer rows drawn as
 SAC draws them (HER-relabelled), per goal position along the corridor, f_φ on (s′, g) and on
 (g, g), the positive fraction and how many of those goals lie inside B_f's own goal range, and
@@ -222,26 +224,38 @@ def print_rewards(program: Program, st: TrainState, key: jax.Array, n: int = 200
               f"transitions; f(s′, g) − f(g, g) {q((src['f_next'] - src['f_goal'])[pos], '.2f')}")
 
 
+# The proposal diagnostics `goal_history` summarises per window (median over its rounds).
+DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/pool_to_final_min")
+
+
 def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dict]:
     """Per window of `window` env steps of a member's log records (those with `goals` [K, 2]
     and those with `eval/success_rate`): the rounds' count, the median and the max over the
     window of each round's median goal path position on `line`, the farthest goal and the best
-    eval success (nan where the window has no evaluation)."""
+    eval success (nan where the window has no evaluation); and the median over the window's
+    proposals of each of `DIAGNOSTICS` (keyed by its name after the slash; nan where none
+    logged it)."""
     bins: dict[int, list[np.ndarray]] = {}
     best: dict[int, float] = {}
+    diag: dict[tuple[int, str], list[float]] = {}
     for rec in records:
         w = int(rec["env_steps"]) // window
         if "goals" in rec:
             bins.setdefault(w, []).append(path_position(line, np.asarray(rec["goals"])))
         if "eval/success_rate" in rec:
             best[w] = max(best.get(w, 0.0), float(rec["eval/success_rate"]))
+        for k in DIAGNOSTICS:
+            if k in rec:
+                diag.setdefault((w, k), []).append(float(rec[k]))
     rows = []
     for w in sorted(bins):
         pos = np.stack(bins[w])  # [rounds, K]
         med = np.median(pos, axis=1)
         rows.append({"from": w * window, "to": (w + 1) * window, "rounds": len(pos),
                      "median": float(np.median(med)), "max": float(med.max()),
-                     "farthest": float(pos.max()), "eval": best.get(w, float("nan"))})
+                     "farthest": float(pos.max()), "eval": best.get(w, float("nan")),
+                     **{k.split("/")[1]: float(np.median(diag[w, k])) if (w, k) in diag
+                        else float("nan") for k in DIAGNOSTICS}})
     return rows
 
 
@@ -259,13 +273,18 @@ def print_history(run_dir: str, member: int, window: int) -> None:
     line = maze_corridor(make_env(config), config.env, "--history")
     rows = goal_history(line, load_records(member_dir), window)
     total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
+    names = [k.split("/")[1] for k in DIAGNOSTICS]
+    extra = [n for n in names if any(np.isfinite(r[n]) for r in rows)]  # logged by the run
     print(f"curriculum goals' path positions (of {total:.0f}) per window: the rounds' median "
-          "goal (its median and max over the window), the farthest goal, best eval success")
+          "goal (its median and max over the window), the farthest goal, best eval success"
+          + (f"; the proposals' median {', '.join(extra)}" if extra else ""))
     print("| env steps | rounds | median goal: median | median goal: max | farthest goal |"
-          " best eval success |\n|---|---|---|---|---|---|")
+          " best eval success |" + "".join(f" {n} |" for n in extra)
+          + "\n|---|---|---|---|---|---|" + "---|" * len(extra))
     for r in rows:
         print(f"| {r['from']:,}–{r['to']:,} | {r['rounds']} | {r['median']:.1f} | "
-              f"{r['max']:.1f} | {r['farthest']:.1f} | {r['eval']:.1f} |")
+              f"{r['max']:.1f} | {r['farthest']:.1f} | {r['eval']:.1f} |"
+              + "".join(f" {r[n]:.3g} |" for n in extra))
 
 
 def restore_member(run_dir: str, member: int,

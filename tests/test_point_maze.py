@@ -684,7 +684,10 @@ def test_probe_goal_history_by_window():
         {"env_steps": 100, "goals": at(1, 1, 1)},
         {"env_steps": 200, "goals": at(0, 2, 2), "eval/success_rate": 0.3},
         {"env_steps": 300, "goals": at(0, 0, 1)},
-        {"env_steps": 1000, "goals": at(0, 3, 3)},  # the next window of 1,000 steps
+        {"env_steps": 1000, "goals": at(0, 3, 3), "curriculum/goal_p": 0.2,
+         "curriculum/candidate_p_max": 0.9, "curriculum/pool_to_final_min": 3.0},
+        {"env_steps": 1100, "curriculum/goal_p": 0.4, "curriculum/candidate_p_max": 0.5,
+         "curriculum/pool_to_final_min": 1.0},  # the next window of 1,000 steps
         {"env_steps": 1500, "eval/success_rate": 1.0},
         {"env_steps": 1600, "eval/success_rate": 0.5},
     ]
@@ -695,6 +698,11 @@ def test_probe_goal_history_by_window():
     assert rows[0]["farthest"] == pytest.approx(arc[2]) and rows[0]["eval"] == 0.3
     assert rows[1]["median"] == rows[1]["max"] == rows[1]["farthest"] == pytest.approx(arc[3])
     assert rows[1]["eval"] == 1.0
+    # the proposals' diagnostics: medians over the window's proposals, nan where none logged
+    assert np.isnan(rows[0]["goal_p"]) and np.isnan(rows[0]["pool_to_final_min"])
+    assert rows[1]["goal_p"] == pytest.approx(0.3)
+    assert rows[1]["candidate_p_max"] == pytest.approx(0.7)
+    assert rows[1]["pool_to_final_min"] == pytest.approx(2.0)
 
 
 def test_probe_history_from_the_log_alone(tmp_path, capsys):
