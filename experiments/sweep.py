@@ -145,7 +145,9 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     """One program: all members of `settings × seeds`; returns one summary row per member
     (every member's, on every process). Each process writes the run directories of the members
     its devices hold. time_limit_s: stop after this much wall-clock (checkpoint, final eval,
-    summary rows) so a time-boxed sweep still ends with results and can be resumed.
+    summary rows) so a time-boxed sweep still ends with results and can be resumed; with
+    `eval_with_collect` such a stop skips the final eval (the resumed call's first collect
+    makes it) and its summary rows show the last logged evaluation.
     sync_timeout_s: how long to wait for the other processes at the end of a round."""
     program = Program(config)
     pad_to = None
@@ -244,11 +246,17 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                       f"member; resume with --resume {out}")
             break
     bar.close()
-    final = _gathered(runner.evaluate(state), f"{out} final", sync_timeout_s)
-    # The final evaluation counts as the others do (`plot.evaluations`): it is the only one
-    # of the last policy where the evaluations ride in the next round's collect.
-    late = np.isnan(reached) & (final["eval/success_rate"] >= 0.9)
-    reached[late] = steps
+    # A stop at the time limit with the evaluations inside the collects skips the final
+    # evaluation: the resumed call's first collect evaluates this policy where the schedule
+    # does (and a resume drops a stop's final record), so one here would only add the
+    # standalone program's compilation to every call; the summary shows the last logged one.
+    final = None
+    if steps >= n_rounds * per_round or not config.eval_with_collect:
+        final = _gathered(runner.evaluate(state), f"{out} final", sync_timeout_s)
+        # The final evaluation counts as the others do (`records.evaluations`): it is the only
+        # one of the last policy where the evaluations ride in the next round's collect.
+        late = np.isnan(reached) & (final["eval/success_rate"] >= 0.9)
+        reached[late] = steps
     wall = clock.run_s()
     rows = []
     for i, (m, log) in enumerate(zip(mems, logs, strict=True)):
@@ -256,13 +264,15 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
             continue
         if log is not None:
             # The summary's final evaluation, in the member's own log as a single run writes
-            # it (`final`: a resume drops it; `plot.evaluations` counts it only where it
+            # it (`final`: a resume drops it; `records.evaluations` counts it only where it
             # measured a later policy than the last logged evaluation).
-            log.write({"env_steps": steps, "wall_s": wall,
-                       **{k: float(v[i]) for k, v in final.items()}, "final": True})
+            if final is not None:
+                log.write({"env_steps": steps, "wall_s": wall,
+                           **{k: float(v[i]) for k, v in final.items()}, "final": True})
             log.close()
         rows.append({"member": m.name, "setting": m.setting, "seed": m.seed,
-                     "final_success": float(final["eval/success_rate"][i]),
+                     "final_success": float(success[i] if final is None
+                                            else final["eval/success_rate"][i]),
                      "steps_to_0.9": None if np.isnan(reached[i]) else int(reached[i]),
                      "wall_s": round(wall, 1), "failed": bool(failed[i]), "dir": dirs[i]})
     # Process 0 reads every member's metrics for the curves: all files closed first.

@@ -306,3 +306,37 @@ def test_sweep_with_evaluations_inside_collect_matches_the_default(tmp_path):
         for s in ev_a:
             for k in ("eval/success_rate", "eval/final_dist"):
                 assert ev_f[s][k] == pytest.approx(ev_a[s][k], abs=1e-5), (s, k)
+
+
+@pytest.mark.slow
+def test_time_boxed_sweep_with_evaluations_inside_collect_logs_the_whole_run(tmp_path):
+    """With eval_with_collect, a stop at the time limit skips the final evaluation: no
+    `final` record, the summary's final success is the last logged evaluation (here the
+    initial policy's, inside round 0's collect); resumed, each member's log equals the
+    uninterrupted run's record for record (wall-clock aside), so no evaluation is lost, and
+    so do the summary rows."""
+    from experiments import sweep as sweep_cli
+    from experiments.records import load_records
+    from tests.test_trainer import TINY
+
+    per_round = TINY.num_envs * 100
+    config = resolve(dataclasses.replace(TINY, total_env_steps=3 * per_round,
+                                         eval_with_collect=True))
+    whole_dir, boxed_dir = str(tmp_path / "whole"), str(tmp_path / "boxed")
+    whole = sweep_cli.run_program(config, [{}], 2, whole_dir, progress=False)
+    boxed = sweep_cli.run_program(config, [{}], 2, boxed_dir, progress=False, time_limit_s=0.0)
+    members = sorted(d for d in os.listdir(boxed_dir) if d.startswith("00"))
+    for d, row in zip(members, boxed, strict=True):
+        records = load_records(os.path.join(boxed_dir, d))
+        assert [(r["env_steps"], r.get("final", False)) for r in records] == [(per_round, False)]
+        assert records[0]["eval/env_steps"] == 0
+        assert row["final_success"] == records[0]["eval/success_rate"]
+    resumed = sweep_cli.run_program(config, [{}], 2, boxed_dir, resume=True, progress=False)
+    drop = lambda r: {k: v for k, v in r.items() if k != "wall_s"}  # noqa: E731
+    for d in members:
+        want = [drop(r) for r in load_records(os.path.join(whole_dir, d))]
+        assert [drop(r) for r in load_records(os.path.join(boxed_dir, d))] == want
+        assert [r["env_steps"] for r in want] == [per_round, 2 * per_round, 3 * per_round,
+                                                  3 * per_round]
+    keep = ("member", "seed", "final_success", "steps_to_0.9", "failed")
+    assert [{k: r[k] for k in keep} for r in resumed] == [{k: r[k] for k in keep} for r in whole]
