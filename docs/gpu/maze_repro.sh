@@ -9,7 +9,9 @@
 # update per env step, one episode per round), evaluated every 2,000 env steps on 10 episodes
 # at the final goal. The programs run side by side, time-boxed to what is left of END seconds
 # (default 560): on a machine of several GPUs, program i on GPU i mod (number of GPUs), and the
-# programs that share a card an equal share of 90% of its memory each. A program that runs
+# programs that share a card an equal share of 90% of its memory each; each sweep's own time
+# limit leaves RESERVE seconds (default 70) of END for its start, its last round, its
+# checkpoint and the packing of the outputs. A program that runs
 # out of time leaves a checkpoint in $WORK/<name> (default WORK=runs/maze_repro; <name> as
 # name() below) and the next invocation with the same WORK resumes it; finished ones are
 # skipped (DONE marker); compiled programs are cached in $WORK/jax_cache. EXTRA is passed on
@@ -49,7 +51,7 @@ CARDS=$(( NGPU > 0 ? NGPU : 1 ))  # no nvidia-smi (a CPU dry run): one device
 PER_CARD=$(( (${#todo[@]} + CARDS - 1) / CARDS ))
 FRAC=$(python3 -c "print(round(0.9 / $PER_CARD, 2))")
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
-LIMIT=$((END - SECONDS - 70))
+LIMIT=$((END - SECONDS - ${RESERVE:-70}))
 echo "${#todo[@]} programs on $CARDS card(s), sweep time limit ${LIMIT} s"
 sync_out() {
   (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
