@@ -189,6 +189,13 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         logs.append(Logger(d, start * per_round if resume else None))
     n_rounds = -(-config.total_env_steps // per_round)
     lead = jax.process_index() == 0
+    # Every program the rounds will call, compiled side by side before the first round (the
+    # final evaluation's too, unless a time limit may stop the run before it: see below).
+    t0 = time.perf_counter()
+    n_programs = runner.precompile(state, [schedule(config, r) for r in range(start, n_rounds)],
+                                   evaluate=time_limit_s is None or not config.eval_with_collect)
+    if lead and progress:
+        print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s", flush=True)
     bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not (progress and lead))
     last_ckpt = start * per_round
     padding = np.array([m.padding for m in mems])

@@ -191,6 +191,12 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
         checkpoint.save_config(run_dir, config)
     per_round = config.num_envs * program.T
     n_rounds = -(-config.total_env_steps // per_round)
+    # Every program the run calls (its final evaluation too), compiled side by side up front.
+    t0 = time.perf_counter()
+    n_programs = runner.precompile(
+        state, [schedule(config, r) for r in range(start_round, n_rounds)], evaluate=True)
+    if progress:
+        print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s", flush=True)
     log = Logger(run_dir, start_round * per_round if resume else None)
     bar = tqdm(total=n_rounds * per_round, initial=start_round * per_round, unit="step",
                disable=not progress, dynamic_ncols=True)

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -697,6 +699,43 @@ class Runner:
 
     def evaluate(self, state: TrainState) -> dict:
         return self._eval(state)
+
+    def precompile(self, state: TrainState, plans: Iterable[Schedule],
+                   evaluate: bool = False, threads: int | None = None) -> int:
+        """Compile every piece that rounds of these `plans` call (and, with `evaluate`, the
+        standalone evaluation), each once, before the first round; returns how many programs.
+
+        The pieces are traced and lowered here one after another (Python), then XLA compiles
+        them side by side in `threads` threads (default: one per program, at most one per CPU
+        core): on a host with cores to spare a fresh machine waits for its longest compilation
+        rather than their sum. The compiled programs land in
+        jax's caches, so the rounds' own calls of the pieces compile nothing (nor does a resumed
+        call that loads them from the persistent compilation cache). `state` gives the shapes
+        and placements (a fresh or restored state; nothing is run or donated)."""
+        wanted: dict[tuple, Callable] = {}
+
+        def want(key: tuple, fn: Callable) -> Callable:
+            def stub(s, *_):  # records the piece; `_round` decides which pieces a plan calls
+                wanted[key] = fn
+                return s, {}
+            return stub
+
+        def want_collect(s, random_actions, ev, n):
+            return want(("collect", random_actions, ev, n),
+                        self._collect(random_actions, ev, n))(s)
+
+        for plan in plans:
+            _round(state, plan, want(("propose",), self._propose), want_collect,
+                   lambda s, n: want(("sac", n), self._sac(n))(s),
+                   lambda s, n: want(("f", n), self._f(n))(s), want(("cnml",), self._cnml),
+                   lambda s: want(("evaluate",), self._eval)(s)[1])
+        if evaluate:
+            wanted[("evaluate",)] = self._eval
+        lowered = [fn.lower(state) for fn in wanted.values()]
+        if lowered:
+            with ThreadPoolExecutor(threads or min(len(lowered), os.cpu_count() or 1)) as pool:
+                list(pool.map(lambda low: low.compile(), lowered))
+        return len(lowered)
 
     def pieces(self, sac_updates: int, f_steps: int) -> dict[str, Callable]:
         """The jitted pieces of a round by name, each state -> (state, metrics) with the state

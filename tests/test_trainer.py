@@ -368,3 +368,45 @@ def test_evaluation_inside_collect_is_the_evaluation_and_leaves_training_alone(r
     for k in ev:
         np.testing.assert_allclose(m_fused[k], ev[k], rtol=1e-5, atol=1e-5, err_msg=k)
     assert float(m_fused["eval/env_steps"]) == int(start.env_steps) == 800
+
+
+def test_precompile_compiles_each_piece_of_the_rounds_once_up_front():
+    """`Runner.precompile` compiles exactly the distinct pieces the plans call (read off the
+    plans' fields here), side by side, and then the rounds and the final evaluation compile
+    nothing; their numbers equal those of a runner that compiles as it goes, bit for bit."""
+    compiles = []
+
+    def listener(name, secs, **kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(secs)
+
+    plans = [schedule(TINY, r) for r in range(3)]
+    want = {("evaluate",)}  # the final evaluation, asked for below
+    for p in plans:
+        want |= {("collect", p.random_actions, p.evaluate_in_collect,
+                  p.sac_updates if p.sac_in_collect else 0)}
+        want |= {("propose",)} if p.propose else set()
+        want |= {("sac", p.sac_updates)} if p.sac_updates and not p.sac_in_collect else set()
+        want |= {("f", p.f_steps)} if p.f_steps else set()
+        want |= {("cnml",)} if p.cnml_epochs else set()
+        want |= {("evaluate",)} if p.evaluate else set()
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        runner = Runner(Program(TINY))
+        hp = runner.program.default_hparams()
+        state = runner.init(jax.random.PRNGKey(0), hp)
+        before = len(compiles)
+        assert runner.precompile(state, plans, evaluate=True, threads=2) == len(want) >= 5
+        assert len(compiles) - before == len(want)
+        before = len(compiles)
+        state, ms = run_rounds(runner, state, range(3))
+        final = jax.device_get(runner.evaluate(state))
+        assert len(compiles) == before
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    lazy = Runner(Program(TINY))
+    state2, ms2 = run_rounds(lazy, lazy.init(jax.random.PRNGKey(0), hp), range(3))
+    for m, m2 in zip(ms + [final], ms2 + [jax.device_get(lazy.evaluate(state2))], strict=True):
+        assert m.keys() == m2.keys()
+        for k in m:
+            np.testing.assert_array_equal(m[k], m2[k], err_msg=k)
