@@ -5,6 +5,8 @@
     python -m experiments.bench_trainer --env PointNMaze --seeds 1,4,16 --utd 0.5
     python -m experiments.bench_trainer --seeds 16 \
         --set cnml_outer_points=255 --set sac_dtype=bfloat16
+    python -m experiments.bench_trainer --env AntUMaze --preset official --seeds 5 \
+        --steps 1000000 --set num_envs=20 --compile-threads 1,16   # compilation only
 
 For each seed count S the script builds the trainer's `Runner` (vmapped over S members when
 S > 1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
@@ -17,7 +19,8 @@ evaluations (at most 1; with `--set eval_with_collect=True` as that share of the
 which run the evaluation's episodes in their own batch: row "collect+eval"; the form not in
 use is timed too, at weight 0; with `--set interleave_updates=True` the collects make the
 round's SAC updates, and the row "sac x<n>" is left out). `--set FIELD=VALUE` overrides any
-TrainConfig field; `--profile DIR` traces one more call of each piece.
+TrainConfig field; `--profile DIR` traces one more call of each piece. `--compile-threads`
+times instead `Runner.precompile` of every piece the run calls, per thread count.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from experiments import profile_trace
 from experiments.benchutil import int_list, overrides, write_csv
 from outpace_jax import curricula
 from outpace_jax.config import HParams, TrainConfig, cpu_smoke, resolve
-from outpace_jax.trainer import Program, Runner, horizon, sac_updates_per_round
+from outpace_jax.trainer import Program, Runner, horizon, sac_updates_per_round, schedule
 
 
 def _timed(fn, state, repeats):
@@ -176,6 +179,20 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
     return rows
 
 
+def compile_time(config: TrainConfig, seeds: int, threads: int, steps: int) -> dict:
+    """`Runner.precompile` of every piece a run of `steps` env steps calls (its final
+    evaluation included) on a fresh runner of `seeds` members with `threads` compile threads:
+    the programs and the seconds (init's own compilation before the clock)."""
+    program, runner, keys, hp, _ = setup(config, seeds)
+    state = jax.block_until_ready(runner.init(keys, hp))
+    n_rounds = -(-steps // (program.config.num_envs * program.T))
+    plans = [schedule(program.config, r) for r in range(n_rounds)]
+    t0 = time.perf_counter()
+    n = runner.precompile(state, plans, evaluate=True, threads=threads)
+    return {"seeds": seeds, "threads": threads, "programs": n,
+            "compile_s": time.perf_counter() - t0}
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     add_run_args(p, preset="paper")
@@ -183,11 +200,27 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--csv", default="build/bench_trainer.csv")
     p.add_argument("--profile", default=None, metavar="DIR", help="trace each piece into DIR")
+    p.add_argument("--compile-threads", default=None, metavar="T1,T2",
+                   help="instead: time Runner.precompile of the whole run's pieces with these "
+                        "thread counts, a fresh runner each")
     args = p.parse_args(argv)
     if args.repeats < 1:
         p.error(f"--repeats {args.repeats} must be >= 1")
     config, seed_list = run_from_args(p, args)
     print(f"devices: {jax.devices()}  jax {jax.__version__}", flush=True)
+    if args.compile_threads is not None:
+        threads = int_list(p, "--compile-threads", args.compile_threads)
+        if not threads or min(threads) < 1:
+            p.error(f"--compile-threads {args.compile_threads!r}: thread counts must be >= 1")
+        print(f"{'seeds':>5} {'threads':>7} {'programs':>8} {'compile_s':>9}")
+        rows = []
+        for s in seed_list:
+            for t in threads:
+                rows.append(compile_time(config, s, t, args.steps))
+                r = rows[-1]
+                print(f"{r['seeds']:>5} {r['threads']:>7} {r['programs']:>8} "
+                      f"{r['compile_s']:>9.1f}", flush=True)
+        return rows
     dev = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
     head = (f"{'piece':<12} {'seeds':>5} {'first_s':>8} {'call_ms':>10} {'per_round':>9} "
             f"{'round_ms':>10}")

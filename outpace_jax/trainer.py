@@ -708,10 +708,9 @@ class Runner:
         The pieces are traced and lowered here one after another (Python), then XLA compiles
         them side by side in `threads` threads (default: one per program, at most one per CPU
         core): on a host with cores to spare a fresh machine waits for its longest compilation
-        rather than their sum. The compiled programs land in
-        jax's caches, so the rounds' own calls of the pieces compile nothing (nor does a resumed
-        call that loads them from the persistent compilation cache). `state` gives the shapes
-        and placements (a fresh or restored state; nothing is run or donated)."""
+        rather than their sum. The compiled programs land in jax's caches, so the rounds' own
+        calls of the pieces compile nothing. `state` gives the shapes and placements (a fresh
+        or restored state; nothing is run or donated)."""
         wanted: dict[tuple, Callable] = {}
 
         def want(key: tuple, fn: Callable) -> Callable:

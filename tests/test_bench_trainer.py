@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from experiments import bench_trainer
 from experiments.bench_trainer import bench_config, calls_per_round
 from outpace_jax.config import TrainConfig, cpu_smoke, resolve
 from outpace_jax.trainer import horizon, schedule
@@ -56,3 +57,15 @@ def test_explicit_settings_win_over_quick_sizes():
     full = bench_config("AntUMaze", "official", None, {}, quick=False,
                         defaults={"buffer_capacity": 1_000_000})
     assert (full.utd, full.buffer_capacity) == (TrainConfig().utd, 1_000_000)
+
+
+def test_compile_threads_times_the_whole_runs_programs():
+    rows = bench_trainer.main(["--quick", "--seeds", "1", "--steps", "1200",
+                               "--compile-threads", "2", "--csv", "/dev/null"])
+    # the quick run's rounds call random and policy collects, SAC, f_φ, meta-NML, a proposal
+    # and the final evaluation: more than four programs, every one compiled before the clock
+    # stops
+    assert [(r["seeds"], r["threads"]) for r in rows] == [(1, 2)]
+    assert rows[0]["programs"] > 4 and rows[0]["compile_s"] > 0
+    with pytest.raises(SystemExit):
+        bench_trainer.main(["--quick", "--seeds", "1", "--compile-threads", "0"])
