@@ -141,14 +141,17 @@ def init_members(program: Program, mems: list[sw.Member], sharding: jax.sharding
 
 def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
                 resume: bool = False, progress: bool = True, members: str = "vmap",
-                time_limit_s: float | None = None, sync_timeout_s: int = 1800) -> list[dict]:
+                time_limit_s: float | None = None, sync_timeout_s: int = 1800,
+                compile_threads: int = 0) -> list[dict]:
     """One program: all members of `settings × seeds`; returns one summary row per member
     (every member's, on every process). Each process writes the run directories of the members
     its devices hold. time_limit_s: stop after this much wall-clock (checkpoint, final eval,
     summary rows) so a time-boxed sweep still ends with results and can be resumed; with
     `eval_with_collect` such a stop skips the final eval (the resumed call's first collect
     makes it) and its summary rows show the last logged evaluation.
-    sync_timeout_s: how long to wait for the other processes at the end of a round."""
+    sync_timeout_s: how long to wait for the other processes at the end of a round.
+    compile_threads: > 0, compile every program before the first round, this many at a time
+    (`Runner.precompile`); 0, each when first called."""
     program = Program(config)
     pad_to = None
     if resume and (saved := checkpoint.latest_meta(out)) is not None:
@@ -189,13 +192,16 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
         logs.append(Logger(d, start * per_round if resume else None))
     n_rounds = -(-config.total_env_steps // per_round)
     lead = jax.process_index() == 0
-    # Every program the rounds will call, compiled side by side before the first round (the
-    # final evaluation's too, unless a time limit may stop the run before it: see below).
-    t0 = time.perf_counter()
-    n_programs = runner.precompile(state, [schedule(config, r) for r in range(start, n_rounds)],
-                                   evaluate=time_limit_s is None or not config.eval_with_collect)
-    if lead and progress:
-        print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s", flush=True)
+    if compile_threads:  # every program the rounds call, before the first round (the final
+        # evaluation's too, unless a time limit may stop the run before it: see below)
+        t0 = time.perf_counter()
+        n_programs = runner.precompile(
+            state, [schedule(config, r) for r in range(start, n_rounds)],
+            evaluate=time_limit_s is None or not config.eval_with_collect,
+            threads=compile_threads)
+        if lead and progress:
+            print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s",
+                  flush=True)
     bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not (progress and lead))
     last_ckpt = start * per_round
     padding = np.array([m.padding for m in mems])
@@ -385,7 +391,8 @@ def main() -> None:
             f"process(es) → {sub}")
         prog_rows = run_program(config, settings, args.seeds, sub,
                                 resume=args.resume is not None, time_limit_s=args.time_limit_s,
-                                members=args.members, sync_timeout_s=args.sync_timeout_s)
+                                members=args.members, sync_timeout_s=args.sync_timeout_s,
+                                compile_threads=args.compile_threads)
         for r in prog_rows:
             r["setting"] = "-".join(filter(None, [
                 "-".join(f"{k}={v}" for k, v in overrides.items()), r["setting"]]))

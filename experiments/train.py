@@ -35,6 +35,9 @@ class Args(TrainConfig):
     demo: bool = False  # the short CPU demo of `make train` (small nets, 40k env steps)
     resume: str | None = None  # run directory to continue from its latest checkpoint
     time_limit_s: float | None = None  # stop early (checkpoint, eval, plots) after this long
+    # > 0: compile every program before the first round, this many at a time
+    # (`Runner.precompile`); 0: each when first called, overlapping the rounds already queued
+    compile_threads: int = 0
 
 
 def config_of(args: Args) -> TrainConfig:
@@ -161,7 +164,8 @@ class Logger:
 
 
 def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool = False,
-          progress: bool = True, time_limit_s: float | None = None) -> dict:
+          progress: bool = True, time_limit_s: float | None = None,
+          compile_threads: int = 0) -> dict:
     """Run `config` to its budget (or `time_limit_s` of wall-clock, whichever comes first);
     returns the final metrics. Writes everything to run_dir.
 
@@ -191,12 +195,14 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
         checkpoint.save_config(run_dir, config)
     per_round = config.num_envs * program.T
     n_rounds = -(-config.total_env_steps // per_round)
-    # Every program the run calls (its final evaluation too), compiled side by side up front.
-    t0 = time.perf_counter()
-    n_programs = runner.precompile(
-        state, [schedule(config, r) for r in range(start_round, n_rounds)], evaluate=True)
-    if progress:
-        print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s", flush=True)
+    if compile_threads:  # every program the run calls (its final evaluation too), up front
+        t0 = time.perf_counter()
+        n_programs = runner.precompile(
+            state, [schedule(config, r) for r in range(start_round, n_rounds)], evaluate=True,
+            threads=compile_threads)
+        if progress:
+            print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s",
+                  flush=True)
     log = Logger(run_dir, start_round * per_round if resume else None)
     bar = tqdm(total=n_rounds * per_round, initial=start_round * per_round, unit="step",
                disable=not progress, dynamic_ncols=True)
@@ -235,7 +241,7 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
 def main(argv: Sequence[str] | None = None) -> None:
     args, config = parse(argv)
     out = train(config, run_dir=args.resume or args.run_dir, resume=args.resume is not None,
-                time_limit_s=args.time_limit_s)
+                time_limit_s=args.time_limit_s, compile_threads=args.compile_threads)
     print(f"result: env={config.env} env_steps={out['env_steps']} "
           f"eval/success_rate={out['eval/success_rate']:.2f} wall_s={out['wall_s']:.0f} "
           f"(logs, checkpoints and plots in {out['run_dir']})")

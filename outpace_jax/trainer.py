@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -701,16 +700,19 @@ class Runner:
         return self._eval(state)
 
     def precompile(self, state: TrainState, plans: Iterable[Schedule],
-                   evaluate: bool = False, threads: int | None = None) -> int:
+                   evaluate: bool = False, threads: int = 1) -> int:
         """Compile every piece that rounds of these `plans` call (and, with `evaluate`, the
         standalone evaluation), each once, before the first round; returns how many programs.
 
         The pieces are traced and lowered here one after another (Python), then XLA compiles
-        them side by side in `threads` threads (default: one per program, at most one per CPU
-        core): on a host with cores to spare a fresh machine waits for its longest compilation
-        rather than their sum. The compiled programs land in jax's caches, so the rounds' own
-        calls of the pieces compile nothing. `state` gives the shapes and placements (a fresh
-        or restored state; nothing is run or donated)."""
+        them, `threads` at a time: where cores are idle a fresh machine then waits for its
+        longest compilation rather than their sum. (Compiling as the rounds go, a piece first
+        called compiles while the rounds queued before it run, which hides part of it.) The
+        compiled programs land in jax's caches, so the rounds' own calls of the pieces compile
+        nothing. `state` gives the shapes and placements (a fresh or restored state; nothing
+        is run or donated)."""
+        if threads < 1:
+            raise ValueError(f"precompile: threads={threads} must be >= 1")
         wanted: dict[tuple, Callable] = {}
 
         def want(key: tuple, fn: Callable) -> Callable:
@@ -732,7 +734,7 @@ class Runner:
             wanted[("evaluate",)] = self._eval
         lowered = [fn.lower(state) for fn in wanted.values()]
         if lowered:
-            with ThreadPoolExecutor(threads or min(len(lowered), os.cpu_count() or 1)) as pool:
+            with ThreadPoolExecutor(min(threads, len(lowered))) as pool:
                 list(pool.map(lambda low: low.compile(), lowered))
         return len(lowered)
 

@@ -396,6 +396,8 @@ def test_precompile_compiles_each_piece_of_the_rounds_once_up_front():
         hp = runner.program.default_hparams()
         state = runner.init(jax.random.PRNGKey(0), hp)
         before = len(compiles)
+        with pytest.raises(ValueError, match="threads=0"):
+            runner.precompile(state, plans, threads=0)
         assert runner.precompile(state, plans, evaluate=True, threads=2) == len(want) >= 5
         assert len(compiles) - before == len(want)
         before = len(compiles)
