@@ -1,6 +1,7 @@
 """Resuming a run continues its own saved config: flags may change only the safe fields."""
 
 import dataclasses
+import gc
 import json
 import os
 
@@ -107,6 +108,9 @@ def test_checkpoint_stores_and_checks_its_config(tmp_path):
         checkpoint.restore(d, target, config=dataclasses.replace(OFFICIAL, cost_form="paper"))
 
 
+# A restore that orbax abandons on garbage leaves its other shard reads un-awaited; they are
+# collected at the end of this test (not in whichever test the garbage collector picks next).
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     d = str(tmp_path)
     path = checkpoint.save(d, 10, _tiny_state(), {"round": 1})
@@ -127,6 +131,7 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
     good = checkpoint.save(d, 30, _tiny_state(), {"round": 3})
     with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{good}'.*shape"):
         checkpoint.restore(d, {"w": jnp.zeros((3, 3)), "n": jnp.int32(0)})
+    gc.collect()
 
 
 def _re(s):

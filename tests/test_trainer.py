@@ -2,6 +2,7 @@
 and a checkpoint/resume round trip that must continue bit-identically."""
 
 import dataclasses
+import gc
 
 import jax
 import numpy as np
@@ -141,6 +142,8 @@ def test_rounds_run_and_resume_bit_identical(runner, tmp_path):
         np.testing.assert_array_equal(cont[0][k], again[0][k], err_msg=k)
 
 
+# orbax's abandoned shard reads are collected here (see tests/test_resume.py's corrupt test)
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_checkpoint_raises(runner, tmp_path):
     state = runner.init(jax.random.PRNGKey(0), runner.program.default_hparams())
     path = checkpoint.save(str(tmp_path), 5, state, {"round": 1})
@@ -156,6 +159,7 @@ def test_corrupt_checkpoint_raises(runner, tmp_path):
     # a step that was never saved names itself and the steps there are
     with pytest.raises(checkpoint.CheckpointError, match=r"step 6 .*there are \[5\]"):
         checkpoint.restore(str(tmp_path), state, step=6)
+    gc.collect()
 
 
 @pytest.mark.slow
