@@ -35,9 +35,10 @@ import numpy as np
 
 from experiments import profile_trace
 from experiments.benchutil import int_list, overrides, write_csv
+from experiments.train import compile_up_front
 from outpace_jax import curricula
 from outpace_jax.config import HParams, TrainConfig, cpu_smoke, resolve
-from outpace_jax.trainer import Program, Runner, horizon, sac_updates_per_round, schedule
+from outpace_jax.trainer import Program, Runner, horizon, sac_updates_per_round
 
 
 def _timed(fn, state, repeats):
@@ -186,11 +187,9 @@ def compile_time(config: TrainConfig, seeds: int, threads: int, steps: int) -> d
     program, runner, keys, hp, _ = setup(config, seeds)
     state = jax.block_until_ready(runner.init(keys, hp))
     n_rounds = -(-steps // (program.config.num_envs * program.T))
-    plans = [schedule(program.config, r) for r in range(n_rounds)]
-    t0 = time.perf_counter()
-    n = runner.precompile(state, plans, evaluate=True, threads=threads)
-    return {"seeds": seeds, "threads": threads, "programs": n,
-            "compile_s": time.perf_counter() - t0}
+    n, seconds = compile_up_front(runner, state, program.config, range(n_rounds), threads,
+                                  evaluate=True)
+    return {"seeds": seeds, "threads": threads, "programs": n, "compile_s": seconds}
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

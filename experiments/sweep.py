@@ -37,7 +37,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from experiments.train import Args as TrainArgs
-from experiments.train import Clock, Logger, config_of
+from experiments.train import Clock, Logger, compile_up_front, config_of
 from outpace_jax import checkpoint
 from outpace_jax import sweep as sw
 from outpace_jax.config import TrainConfig
@@ -194,14 +194,9 @@ def run_program(config: TrainConfig, settings: list[dict], seeds: int, out: str,
     lead = jax.process_index() == 0
     if compile_threads:  # every program the rounds call, before the first round (the final
         # evaluation's too, unless a time limit may stop the run before it: see below)
-        t0 = time.perf_counter()
-        n_programs = runner.precompile(
-            state, [schedule(config, r) for r in range(start, n_rounds)],
-            evaluate=time_limit_s is None or not config.eval_with_collect,
-            threads=compile_threads)
-        if lead and progress:
-            print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s",
-                  flush=True)
+        compile_up_front(runner, state, config, range(start, n_rounds), compile_threads,
+                         evaluate=time_limit_s is None or not config.eval_with_collect,
+                         show=lead and progress)
     bar = tqdm(total=n_rounds, initial=start, unit="round", disable=not (progress and lead))
     last_ckpt = start * per_round
     padding = np.array([m.padding for m in mems])

@@ -163,6 +163,19 @@ class Logger:
         self.tb.close()
 
 
+def compile_up_front(runner: Runner, state, config: TrainConfig, rounds: range, threads: int,
+                     evaluate: bool, show: bool = False) -> tuple[int, float]:
+    """`Runner.precompile` of the pieces these rounds call (and the standalone evaluation
+    with `evaluate`), `threads` at a time: (programs, seconds); with `show` printed."""
+    t0 = time.perf_counter()
+    n = runner.precompile(state, [schedule(config, r) for r in rounds], evaluate=evaluate,
+                          threads=threads)
+    seconds = time.perf_counter() - t0
+    if show:
+        print(f"{n} programs compiled in {seconds:.0f} s", flush=True)
+    return n, seconds
+
+
 def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool = False,
           progress: bool = True, time_limit_s: float | None = None,
           compile_threads: int = 0) -> dict:
@@ -196,13 +209,8 @@ def train(config: TrainConfig | None, run_dir: str | None = None, resume: bool =
     per_round = config.num_envs * program.T
     n_rounds = -(-config.total_env_steps // per_round)
     if compile_threads:  # every program the run calls (its final evaluation too), up front
-        t0 = time.perf_counter()
-        n_programs = runner.precompile(
-            state, [schedule(config, r) for r in range(start_round, n_rounds)], evaluate=True,
-            threads=compile_threads)
-        if progress:
-            print(f"{n_programs} programs compiled in {time.perf_counter() - t0:.0f} s",
-                  flush=True)
+        compile_up_front(runner, state, config, range(start_round, n_rounds), compile_threads,
+                         evaluate=True, show=progress)
     log = Logger(run_dir, start_round * per_round if resume else None)
     bar = tqdm(total=n_rounds * per_round, initial=start_round * per_round, unit="step",
                disable=not progress, dynamic_ncols=True)

@@ -713,26 +713,20 @@ class Runner:
         is run or donated)."""
         if threads < 1:
             raise ValueError(f"precompile: threads={threads} must be >= 1")
-        wanted: dict[tuple, Callable] = {}
+        # `_round` decides which pieces a plan calls; these stand-ins note them instead (the
+        # cached jitted pieces are one object per program, so a dict keyed by them dedups).
+        wanted: dict[Callable, None] = {self._eval: None} if evaluate else {}
 
-        def want(key: tuple, fn: Callable) -> Callable:
-            def stub(s, *_):  # records the piece; `_round` decides which pieces a plan calls
-                wanted[key] = fn
-                return s, {}
-            return stub
-
-        def want_collect(s, random_actions, ev, n):
-            return want(("collect", random_actions, ev, n),
-                        self._collect(random_actions, ev, n))(s)
+        def note(fn: Callable, s: TrainState) -> tuple[TrainState, dict]:
+            wanted[fn] = None
+            return s, {}
 
         for plan in plans:
-            _round(state, plan, want(("propose",), self._propose), want_collect,
-                   lambda s, n: want(("sac", n), self._sac(n))(s),
-                   lambda s, n: want(("f", n), self._f(n))(s), want(("cnml",), self._cnml),
-                   lambda s: want(("evaluate",), self._eval)(s)[1])
-        if evaluate:
-            wanted[("evaluate",)] = self._eval
-        lowered = [fn.lower(state) for fn in wanted.values()]
+            _round(state, plan, lambda s: note(self._propose, s),
+                   lambda s, r, ev, n: note(self._collect(r, ev, n), s),
+                   lambda s, n: note(self._sac(n), s), lambda s, n: note(self._f(n), s),
+                   lambda s: note(self._cnml, s), lambda s: note(self._eval, s)[1])
+        lowered = [fn.lower(state) for fn in wanted]
         if lowered:
             with ThreadPoolExecutor(min(threads, len(lowered))) as pool:
                 list(pool.map(lambda low: low.compile(), lowered))
