@@ -3,13 +3,18 @@
 Reads result folders written by `experiments.report` (one CSV per seed, a row per evaluation)
 and writes
 - OUT_STEM.md: per folder the seeds reaching eval success 0.9, the steps to 0.9 per seed and
-  their median (an unreached seed counts as +inf, as in `report`), the final success per seed and
-  the env steps the seeds ran;
+  their median (an unreached seed counts as +inf, as in `report`), the final success per seed,
+  the env steps the seeds ran, and the two-sided Mann–Whitney p of its steps to 0.9 against the
+  first folder's (scipy; an unreached seed ranks after every reached one);
 - OUT_STEM.png: eval success and the curriculum goals' distance to the final goal, mean ± standard
   error over seeds, one curve per folder (paper Fig. 5 / Fig. 4).
 
     python -m experiments.compare docs/results/PointUMaze/curricula \\
         docs/results/PointUMaze/official=outpace docs/results/PointUMaze/official-hgg=hgg
+
+Programs stopped by a time limit end at different env steps, so a seed's "never" means a
+different budget in each folder; `--horizon N` cuts every folder at N env steps (each must have
+run that far), and every row then answers the same question.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import csv
 import os
 
 import numpy as np
+import scipy.stats
 
 from experiments.report import PANELS, finish_panels, mean_se, median_steps, steps_to
 
@@ -42,20 +48,43 @@ def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
     return seeds
 
 
+def cut(seeds: list[dict[str, np.ndarray]], horizon: int, label: str) -> list[dict]:
+    """The seeds' rows with env_steps ≤ horizon; every seed must have run to the horizon (else
+    its unreached 0.9 would mean a smaller budget than the others')."""
+    short = [int(s["env_steps"][-1]) for s in seeds if s["env_steps"][-1] < horizon]
+    if short:
+        raise ValueError(f"{label!r}: a seed ran only {min(short):,} env steps, fewer than the "
+                         f"horizon {horizon:,}")
+    return [{k: v[s["env_steps"] <= horizon] for k, v in s.items()} for s in seeds]
+
+
+def mann_whitney_p(a: list[int | None], b: list[int | None]) -> float:
+    """Two-sided Mann–Whitney U p-value of two sets of steps to 0.9 (None: never, ranked after
+    every reached seed). scipy picks the exact test for small samples without ties."""
+    def inf(steps):
+        return [np.inf if s is None else s for s in steps]
+    return float(scipy.stats.mannwhitneyu(inf(a), inf(b), alternative="two-sided").pvalue)
+
+
 def summary_rows(folders: dict[str, list[dict]]) -> list[str]:
-    """The markdown table, one row per folder (label → seeds)."""
+    """The markdown table, one row per folder (label → seeds); p against the first folder."""
+    first = next(iter(folders))
     lines = ["| curriculum | seeds ≥ 0.9 | steps to 0.9, each seed | median "
-             "| final success, each seed | env steps run |", "|---|---|---|---|---|---|"]
+             f"| final success, each seed | env steps run | vs {first}, Mann–Whitney p |",
+             "|---|---|---|---|---|---|---|"]
+    base = [steps_to(s["env_steps"], s["eval/success_rate"]) for s in folders[first]]
     for label, seeds in folders.items():
         steps = [steps_to(s["env_steps"], s["eval/success_rate"]) for s in seeds]
         med = median_steps(steps)
         reached = sum(s is not None for s in steps)
+        p = "—" if label == first else f"{mann_whitney_p(base, steps):.2g}"
         lines.append(
             f"| {label} | {reached} / {len(seeds)} | "
             + ", ".join("—" if s is None else f"{s / 1000:.1f}k" for s in steps)
             + f" | {f'{med / 1000:.1f}k' if np.isfinite(med) else '—'} | "
             + ", ".join(f"{s['eval/success_rate'][-1]:.1f}" for s in seeds)
-            + " | " + ", ".join(sorted({f"{int(s['env_steps'][-1]):,}" for s in seeds})) + " |")
+            + " | " + ", ".join(sorted({f"{int(s['env_steps'][-1]):,}" for s in seeds}))
+            + f" | {p} |")
     return lines
 
 
@@ -105,10 +134,16 @@ def main() -> None:
     ap.add_argument("out_stem", help="writes OUT_STEM.md and OUT_STEM.png")
     ap.add_argument("folders", nargs="+", metavar="DIR[=LABEL]")
     ap.add_argument("--title", default=None)
+    ap.add_argument("--horizon", type=int, default=None,
+                    help="cut every folder at this many env steps (each must have run that far)")
     args = ap.parse_args()
     folders = {label: load_folder(d) for label, d in parse_folder_args(args.folders).items()}
+    if args.horizon is not None:
+        folders = {label: cut(seeds, args.horizon, label) for label, seeds in folders.items()}
     title = args.title or os.path.basename(os.path.dirname(os.path.abspath(args.out_stem)))
-    lines = [f"# {title}", ""] + summary_rows(folders)
+    head = [f"# {title}", ""] + ([f"Every folder cut at {args.horizon:,} env steps.", ""]
+                                 if args.horizon is not None else [])
+    lines = head + summary_rows(folders)
     os.makedirs(os.path.dirname(os.path.abspath(args.out_stem)), exist_ok=True)
     with open(args.out_stem + ".md", "w") as f:
         f.write("\n".join(lines) + "\n")

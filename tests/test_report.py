@@ -141,8 +141,11 @@ def test_compare_table_and_figure(tmp_path):
                for label, d in compare.parse_folder_args([f"{a}=A", str(b)]).items()}
     assert list(folders) == ["A", "b"]
     lines = compare.summary_rows(folders)
-    assert lines[2] == ("| A | 3 / 3 | 4.0k, 2.0k, 6.0k | 4.0k | 1.0, 1.0, 0.9 | 6,000 |")
-    assert lines[3] == "| b | 1 / 2 | —, 2.0k | — | 0.0, 0.4 | 4,000 |"
+    assert lines[0].endswith("| vs A, Mann–Whitney p |")
+    # b's p: a tie at 2k, so scipy's tie-corrected normal approximation
+    p_b = f"{scipy.stats.mannwhitneyu([4000, 2000, 6000], [np.inf, 2000]).pvalue:.2g}"
+    assert lines[2] == "| A | 3 / 3 | 4.0k, 2.0k, 6.0k | 4.0k | 1.0, 1.0, 0.9 | 6,000 | — |"
+    assert lines[3] == f"| b | 1 / 2 | —, 2.0k | — | 0.0, 0.4 | 4,000 | {p_b} |"
     x, mean, se = compare.seed_curves(folders["A"], "train/goal_to_final")
     np.testing.assert_array_equal(x, steps)
     y = np.array([[8, 6, 4, 2], [8, 5, 3, 1], [8, 7, 6, 5]], float)
@@ -152,6 +155,26 @@ def test_compare_table_and_figure(tmp_path):
     assert np.all(np.isnan(mean_b))
     compare.plot(folders, str(tmp_path / "cmp.png"), "t")
     assert (tmp_path / "cmp.png").stat().st_size > 10_000
+
+
+def test_compare_p_value_and_horizon(tmp_path):
+    steps = list(range(0, 14001, 2000))
+    for name, first in [("a", [1, 2, 3]), ("b", [4, 5, 6])]:  # index of the first ≥ 0.9
+        os.makedirs(tmp_path / name)
+        for i, k in enumerate(first):
+            _write_csv(tmp_path / name / f"s{i}.csv", steps, [float(j >= k) for j in range(8)])
+    folders = {d: compare.load_folder(str(tmp_path / d)) for d in "ab"}
+    # a's three seeds all before b's: the exact two-sided p is 2 / C(6, 3) = 0.1
+    assert compare.mann_whitney_p([2000, 4000, 6000], [8000, 10000, 12000]) == pytest.approx(0.1)
+    assert compare.summary_rows(folders)[3].endswith("| 14,000 | 0.1 |")
+    # cut at 8k: b's seeds at 10k and 12k become "never", and the rows stop at 8k
+    short = {d: compare.cut(s, 8000, d) for d, s in folders.items()}
+    p = scipy.stats.mannwhitneyu([2000, 4000, 6000], [8000, np.inf, np.inf]).pvalue
+    assert compare.summary_rows(short)[3] == (
+        f"| b | 1 / 3 | 8.0k, —, — | — | 1.0, 0.0, 0.0 | 8,000 | {p:.2g} |")
+    with pytest.raises(ValueError, match="'b': a seed ran only 14,000 env steps, fewer than "
+                                         "the horizon 16,000"):
+        compare.cut(folders["b"], 16000, "b")
 
 
 def test_mean_se_leaves_out_missing_values():
