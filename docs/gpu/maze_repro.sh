@@ -18,8 +18,11 @@
 # to every sweep.
 # Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
 # member's metrics, config and the summaries, re-packed every 20 s; at the end jax_cache.tgz,
-# the compiled programs (when under 15 MiB), so that a run on a fresh machine with the same
-# card skips its compiles once they are unpacked into $WORK/jax_cache.
+# the compiled programs (when under 15 MiB). CACHE_IN=path/to/jax_cache.tgz unpacks such an
+# archive into the cache first, so that a fresh machine with the same card type skips the
+# compiles of the same programs (same code, RUNS and EXTRA: a sweep with --compile-threads
+# compiles each piece ahead of its first call and caches it under another key than a sweep
+# that compiles as it goes, so both invocations must agree on that flag).
 # A main buffer of 1M transitions holds a whole run of up to 1M steps, so it changes nothing
 # against the preset's 3M but saves memory and checkpoint time. The meta-NML outer set is 255
 # points per class (the reference: 1,023), which makes each epoch about 4x cheaper.
@@ -28,6 +31,14 @@ WORK="${WORK:-runs/maze_repro}"
 mkdir -p "$OUT" "$WORK"
 # Compiled programs persist beside the checkpoints, so a resumed program skips its compile.
 export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-$(cd "$WORK" && pwd)/jax_cache}"
+# jax keys every cached program also by the path of XLA's autotuning cache, which it puts
+# inside the compilation cache: off, the keys do not depend on where the cache lies, and an
+# archive of it can be unpacked anywhere (a program found in the cache is not autotuned again).
+export JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES="${JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES:-none}"
+if [ -n "${CACHE_IN:-}" ]; then
+  mkdir -p "$JAX_COMPILATION_CACHE_DIR" && tar -xzf "$CACHE_IN" -C "$JAX_COMPILATION_CACHE_DIR" \
+    || { echo "CACHE_IN=$CACHE_IN: cannot unpack it into $JAX_COMPILATION_CACHE_DIR" >&2; exit 1; }
+fi
 [ -f .whl/install.sh ] && source .whl/install.sh  # optional: locally staged wheels
 END=${END:-560}
 RUNS=${RUNS:-"PointUMaze:official:100000 PointNMaze:official:250000 PointSpiralMaze:official:600000"}
