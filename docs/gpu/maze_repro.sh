@@ -18,8 +18,10 @@
 # to every sweep.
 # Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
 # member's metrics, config and the summaries, re-packed every 20 s; at the end jax_cache.tgz,
-# the compiled programs (when under 15 MiB). CACHE_IN=path/to/jax_cache.tgz unpacks such an
-# archive into the cache first, so that a fresh machine with the same card type skips the
+# the compiled programs (over 15 MiB in parts jax_cache.tgz.00, .01, … of 15 MiB, at most 4,
+# so that each comes back from a machine that returns files of up to 16 MiB).
+# CACHE_IN=path/to/jax_cache.tgz (or its parts' common name) unpacks such an archive into the
+# cache first, so that a fresh machine with the same card type skips the
 # compiles of the same programs (same code, RUNS and EXTRA: a sweep with --compile-threads
 # compiles each piece ahead of its first call and caches it under another key than a sweep
 # that compiles as it goes, so both invocations must agree on that flag).
@@ -36,7 +38,8 @@ export JAX_COMPILATION_CACHE_DIR="${JAX_COMPILATION_CACHE_DIR:-$(cd "$WORK" && p
 # archive of it can be unpacked anywhere (a program found in the cache is not autotuned again).
 export JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES="${JAX_PERSISTENT_CACHE_ENABLE_XLA_CACHES:-none}"
 if [ -n "${CACHE_IN:-}" ]; then
-  mkdir -p "$JAX_COMPILATION_CACHE_DIR" && tar -xzf "$CACHE_IN" -C "$JAX_COMPILATION_CACHE_DIR" \
+  parts=("$CACHE_IN"); [ -f "$CACHE_IN" ] || parts=("$CACHE_IN".[0-9][0-9])
+  mkdir -p "$JAX_COMPILATION_CACHE_DIR" && cat "${parts[@]}" | tar -xz -C "$JAX_COMPILATION_CACHE_DIR" \
     || { echo "CACHE_IN=$CACHE_IN: cannot unpack it into $JAX_COMPILATION_CACHE_DIR" >&2; exit 1; }
 fi
 [ -f .whl/install.sh ] && source .whl/install.sh  # optional: locally staged wheels
@@ -91,8 +94,14 @@ done
 while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
 wait
 sync_out
-(cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .) \
-  && [ "$(stat -c %s "$OUT/jax_cache.tgz")" -lt 15728640 ] || rm -f "$OUT/jax_cache.tgz"
+if (cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .); then
+  size=$(stat -c %s "$OUT/jax_cache.tgz")
+  if [ "$size" -gt 62914560 ]; then
+    echo "jax_cache.tgz: $size bytes, more than 4 parts of 15 MiB; not kept"; rm -f "$OUT/jax_cache.tgz"
+  elif [ "$size" -gt 15728640 ]; then
+    split -d -b 15M "$OUT/jax_cache.tgz" "$OUT/jax_cache.tgz." && rm -f "$OUT/jax_cache.tgz"
+  fi
+fi
 for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur flags <<< "$run"
   n=$(name "$env" "$preset" "$cur" "$flags")
