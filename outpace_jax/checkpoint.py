@@ -104,22 +104,38 @@ def restore(run_dir: str, target: Any, step: int | None = None,
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
     try:
         with ocp.StandardCheckpointer() as ckpt:
+            # The tree and shapes are compared with the saved metadata before anything is read:
+            # an orbax restore into other shapes fails part-way and leaves its other reads
+            # pending, to be torn down later in whatever code is running then.
+            _check_tree(path, ocp.tree.to_flat_dict(ckpt.metadata(path).item_metadata.tree),
+                        ocp.tree.to_flat_dict(abstract))
             state = ckpt.restore(path, abstract)
         with open(path + ".json") as f:
             meta = json.load(f)
+    except CheckpointError:
+        raise
     except Exception as e:  # orbax raises many kinds; one clear error for the caller
         raise CheckpointError(f"checkpoint {path!r} cannot be restored: {e}") from e
-    mismatched = [
-        (jax.tree_util.keystr(k), a.shape, b.shape)
-        for (k, a), b in zip(jax.tree_util.tree_leaves_with_path(state),
-                             jax.tree.leaves(target), strict=True)
-        if a.shape != b.shape
-    ]
-    if mismatched:
-        raise CheckpointError(f"checkpoint {path!r} does not match the run: {mismatched[:3]}")
     if config is not None and isinstance(meta.get("config"), dict):
         check_config(config_from_dict(meta["config"]), config, where=f"checkpoint {path!r}")
     return state, meta
+
+
+def _check_tree(path: str, saved: dict, wanted: dict) -> None:
+    """CheckpointError unless the flat trees (key path → leaf with a shape) of the checkpoint
+    and of the run hold the same leaves at the same shapes; names up to 3 of each difference."""
+    only_saved, only_run = sorted(set(saved) - set(wanted)), sorted(set(wanted) - set(saved))
+    shapes = [("/".join(k), tuple(saved[k].shape), tuple(wanted[k].shape))
+              for k in sorted(set(saved) & set(wanted))
+              if tuple(saved[k].shape) != tuple(wanted[k].shape)]
+    if only_saved or only_run or shapes:
+        raise CheckpointError(
+            f"checkpoint {path!r} does not match the run:"
+            + (f" leaves only in the checkpoint {['/'.join(k) for k in only_saved[:3]]}"
+               if only_saved else "")
+            + (f" leaves only in the run {['/'.join(k) for k in only_run[:3]]}"
+               if only_run else "")
+            + (f" shapes (leaf, checkpoint, run) {shapes[:3]}" if shapes else ""))
 
 
 # ---- the run's config ------------------------------------------------------------------------

@@ -128,10 +128,22 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
                     f.write(b"garbage")
     with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{path}' cannot be"):
         checkpoint.restore(d, target)
-    good = checkpoint.save(d, 30, _tiny_state(), {"round": 3})
-    with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{good}'.*shape"):
-        checkpoint.restore(d, {"w": jnp.zeros((3, 3)), "n": jnp.int32(0)})
     gc.collect()
+
+
+def test_checkpoint_of_other_shapes_or_leaves_is_named_before_reading(tmp_path):
+    """Compared with the saved metadata before orbax reads anything (a restore into other
+    shapes would fail part-way, its other reads left pending)."""
+    d = str(tmp_path)
+    good = checkpoint.save(d, 30, _tiny_state(), {"round": 3})
+    with pytest.raises(checkpoint.CheckpointError, match=_re(
+            f"checkpoint '{good}' does not match the run: shapes (leaf, checkpoint, run) "
+            "[('w', (2, 3), (3, 3))]")):
+        checkpoint.restore(d, {"w": jnp.zeros((3, 3)), "n": jnp.int32(0)})
+    with pytest.raises(checkpoint.CheckpointError, match=_re(
+            "does not match the run: leaves only in the checkpoint ['n'] leaves only in the "
+            "run ['m']")):
+        checkpoint.restore(d, {"w": jnp.zeros((2, 3)), "m": jnp.int32(0)})
 
 
 def _re(s):
