@@ -43,6 +43,13 @@ if [ -n "${CACHE_IN:-}" ]; then
     || { echo "CACHE_IN=$CACHE_IN: cannot unpack it into $JAX_COMPILATION_CACHE_DIR" >&2; exit 1; }
 fi
 [ -f .whl/install.sh ] && source .whl/install.sh  # optional: locally staged wheels
+# Programs compiled up front (EXTRA="--compile-threads N") and lazily are cached under
+# different keys: a later call with another EXTRA compiles everything again.
+if [ -f "$WORK/EXTRA" ] && [ "$(cat "$WORK/EXTRA")" != "${EXTRA:-}" ]; then
+  echo "note: EXTRA='${EXTRA:-}' differs from the first call's '$(cat "$WORK/EXTRA")' in $WORK;" \
+       "the cached programs of one may not serve the other"
+fi
+[ -f "$WORK/EXTRA" ] || echo "${EXTRA:-}" > "$WORK/EXTRA"
 END=${END:-560}
 RUNS=${RUNS:-"PointUMaze:official:100000 PointNMaze:official:250000 PointSpiralMaze:official:600000"}
 todo=()
