@@ -72,12 +72,13 @@ def summary_rows(folders: dict[str, list[dict]]) -> list[str]:
     lines = ["| curriculum | seeds ≥ 0.9 | steps to 0.9, each seed | median "
              f"| final success, each seed | env steps run | vs {first}, Mann–Whitney p |",
              "|---|---|---|---|---|---|---|"]
-    base = [steps_to(s["env_steps"], s["eval/success_rate"]) for s in folders[first]]
+    to_09 = {label: [steps_to(s["env_steps"], s["eval/success_rate"]) for s in seeds]
+             for label, seeds in folders.items()}
     for label, seeds in folders.items():
-        steps = [steps_to(s["env_steps"], s["eval/success_rate"]) for s in seeds]
+        steps = to_09[label]
         med = median_steps(steps)
         reached = sum(s is not None for s in steps)
-        p = "—" if label == first else f"{mann_whitney_p(base, steps):.2g}"
+        p = "—" if label == first else f"{mann_whitney_p(to_09[first], steps):.2g}"
         lines.append(
             f"| {label} | {reached} / {len(seeds)} | "
             + ", ".join("—" if s is None else f"{s / 1000:.1f}k" for s in steps)
