@@ -709,8 +709,10 @@ class Runner:
         longest compilation rather than their sum. (Compiling as the rounds go, a piece first
         called compiles while the rounds queued before it run, which hides part of it.) The
         compiled programs land in jax's caches, so the rounds' own calls of the pieces compile
-        nothing. `state` gives the shapes and placements (a fresh or restored state; nothing
-        is run or donated)."""
+        nothing. jax's persistent cache files them under other keys than a run that compiles
+        as it goes (measured, cause not traced): a cache written one way serves runs of the
+        same way only. `state` gives the shapes and placements (a fresh or restored state;
+        nothing is run or donated)."""
         if threads < 1:
             raise ValueError(f"precompile: threads={threads} must be >= 1")
         # `_round` decides which pieces a plan calls; these stand-ins note them instead (the
