@@ -210,11 +210,7 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
 
 
 def _plot(curves: dict, path: str, label: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     n = min(len(r) for r in curves.values())
     x = np.array([r["env_steps"] for r in next(iter(curves.values()))[:n]], float)
@@ -237,11 +233,7 @@ def _plot_critics(curves: dict, path: str, label: str) -> None:
     with_q = {m: rows for m, rows in with_q.items() if rows}
     if not with_q:
         return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for i, (m, rows) in enumerate(with_q.items()):
         x = [r["env_steps"] for r in rows]
@@ -252,10 +244,7 @@ def _plot_critics(curves: dict, path: str, label: str) -> None:
     ax.set(xlabel="env steps", ylabel="Q mean (sampled batch)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.suptitle(label, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save(fig, path, label)
 
 
 def finish_panels(fig, axes, path: str, title: str) -> None:
@@ -265,12 +254,26 @@ def finish_panels(fig, axes, path: str, title: str) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-0.05, 1.05)
     axes[0].legend(fontsize=8)
+    save(fig, path, title)
+
+
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (imported here, not at the top, so
+    that the tables need no matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save(fig, path: str, title: str) -> None:
+    """Title, layout, a 110-dpi PNG at `path`; closes the figure."""
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    import matplotlib.pyplot as plt  # the caller chose the backend
-
-    plt.close(fig)
+    pyplot().close(fig)
 
 
 def main() -> None:
