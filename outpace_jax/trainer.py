@@ -676,15 +676,25 @@ class Runner:
         wrap = (functools.partial(over_members, how=members, sharding=sharding) if batched
                 else (lambda f: f))
         p = program
-        self._propose = jax.jit(wrap(p.propose), donate_argnums=0)
+        # A piece's state goes back where it came from. Left to XLA, the outputs on a
+        # one-device mesh come back labelled replicated (the same bytes, another sharding), so
+        # a piece first called after round 0 lowered to another program text than one
+        # compiled up front from the initial state: another persistent-cache key.
+        # (Metrics: XLA's choice.)
+        kept = {} if sharding is None else {"out_shardings": (sharding, None)}
+
+        def piece(f: Callable) -> Callable:  # state -> (state, metrics), the state donated
+            return jax.jit(wrap(f), donate_argnums=0, **kept)
+
+        self._propose = piece(p.propose)
         self._collect = functools.lru_cache(maxsize=None)(
-            lambda flag, ev, n: jax.jit(wrap(functools.partial(
-                p.collect, random_actions=flag, evaluate=ev, updates=n)), donate_argnums=0))
+            lambda flag, ev, n: piece(functools.partial(
+                p.collect, random_actions=flag, evaluate=ev, updates=n)))
         self._sac = functools.lru_cache(maxsize=None)(
-            lambda n: jax.jit(wrap(functools.partial(p.sac_updates, n=n)), donate_argnums=0))
+            lambda n: piece(functools.partial(p.sac_updates, n=n)))
         self._f = functools.lru_cache(maxsize=None)(
-            lambda n: jax.jit(wrap(functools.partial(p.potential_block, n=n)), donate_argnums=0))
-        self._cnml = jax.jit(wrap(functools.partial(p.cnml_train, epochs=1)), donate_argnums=0)
+            lambda n: piece(functools.partial(p.potential_block, n=n)))
+        self._cnml = piece(functools.partial(p.cnml_train, epochs=1))
         self._eval = jax.jit(wrap(p.evaluate))
         # Committed to a device, like the leaves of a restored checkpoint (orbax commits
         # them): a fresh and a resumed state then run the same compiled pieces.
@@ -709,10 +719,11 @@ class Runner:
         longest compilation rather than their sum. (Compiling as the rounds go, a piece first
         called compiles while the rounds queued before it run, which hides part of it.) The
         compiled programs land in jax's caches, so the rounds' own calls of the pieces compile
-        nothing. jax's persistent cache files them under other keys than a run that compiles
-        as it goes (measured, cause not traced): a cache written one way serves runs of the
-        same way only. `state` gives the shapes and placements (a fresh or restored state;
-        nothing is run or donated)."""
+        nothing. In jax's persistent cache they share their keys with a run that compiles as
+        it goes, but for one: the policy's collect, in which jax emits a small helper function
+        once or twice depending on what the process traced before it (docs/RESULTS.md,
+        "Compiled programs carried to a fresh machine"). `state` gives the shapes and
+        placements (a fresh or restored state; nothing is run or donated)."""
         if threads < 1:
             raise ValueError(f"precompile: threads={threads} must be >= 1")
         # `_round` decides which pieces a plan calls; these stand-ins note them instead (the

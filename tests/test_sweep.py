@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from outpace_jax import sweep as sw
 from outpace_jax.trainer import Program, Runner, schedule
@@ -35,6 +36,26 @@ def test_members_padded_to_devices():
 def test_memory_guard_message():
     with pytest.raises(MemoryError, match="GiB"):
         sw.check_memory(per_member=2**50, n_members=4)
+
+
+def test_one_device_sweep_state_keeps_its_sharding():
+    """On a one-device mesh (a sweep on one GPU) XLA labels a piece's outputs replicated unless
+    the piece says otherwise: the same bytes under another sharding, but a piece first called
+    after round 0 then lowers to another program text than one compiled up front from the
+    initial state, which the persistent compilation cache files under another key. Every leaf
+    keeps the init's sharding exactly (`is_equivalent_to` would accept the replicated label)."""
+    program = Program(TINY)
+    mems = sw.members(2, [{}], n_devices=1)
+    one = Mesh(np.asarray(jax.devices()[:1]), ("sweep",))
+    sharding = NamedSharding(one, PartitionSpec("sweep"))
+    runner = Runner(program, batched=True, sharding=sharding)
+    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    hp = sw.stack_hparams(program.default_hparams(), mems)
+    state = runner.init(*jax.device_put((keys, hp), sharding))
+    state, _ = runner.train_round(state, schedule(TINY, 0))
+    moved = [jax.tree_util.keystr(path) for path, leaf in jax.tree_util.tree_leaves_with_path(state)
+             if leaf.sharding != sharding]
+    assert not moved, f"{len(moved)} leaves relabelled, e.g. {moved[:3]}"
 
 
 # slow: the layout is checked in the default suite (test_sweep_distributed.py

@@ -22,9 +22,9 @@
 # so that each comes back from a machine that returns files of up to 16 MiB).
 # CACHE_IN=path/to/jax_cache.tgz (or its parts' common name) unpacks such an archive into the
 # cache first, so that a fresh machine with the same card type skips the
-# compiles of the same programs (same code, RUNS and EXTRA: a sweep with --compile-threads
-# compiles each piece ahead of its first call and caches it under another key than a sweep
-# that compiles as it goes, so both invocations must agree on that flag).
+# compiles of the same programs (same code, RUNS and EXTRA; a sweep with --compile-threads,
+# which compiles each piece ahead of its first call, and one that compiles as it goes share
+# every cached program but the policy's collect).
 # A main buffer of 1M transitions holds a whole run of up to 1M steps, so it changes nothing
 # against the preset's 3M but saves memory and checkpoint time. The meta-NML outer set is 255
 # points per class (the reference: 1,023), which makes each epoch about 4x cheaper.
@@ -43,11 +43,11 @@ if [ -n "${CACHE_IN:-}" ]; then
     || { echo "CACHE_IN=$CACHE_IN: cannot unpack it into $JAX_COMPILATION_CACHE_DIR" >&2; exit 1; }
 fi
 [ -f .whl/install.sh ] && source .whl/install.sh  # optional: locally staged wheels
-# Programs compiled up front (EXTRA="--compile-threads N") and lazily are cached under
-# different keys: a later call with another EXTRA compiles everything again.
+# Programs compiled up front (EXTRA="--compile-threads N") and lazily share their cache keys
+# but for the policy's collect: a later call with another EXTRA compiles that one again.
 if [ -f "$WORK/EXTRA" ] && [ "$(cat "$WORK/EXTRA")" != "${EXTRA:-}" ]; then
   echo "note: EXTRA='${EXTRA:-}' differs from the first call's '$(cat "$WORK/EXTRA")' in $WORK;" \
-       "the cached programs of one may not serve the other"
+       "the policy's collect program compiles again"
 fi
 [ -f "$WORK/EXTRA" ] || echo "${EXTRA:-}" > "$WORK/EXTRA"
 END=${END:-560}
