@@ -26,7 +26,8 @@ import os
 import numpy as np
 import scipy.stats
 
-from experiments.report import PANELS, finish_panels, mean_se, median_steps, pyplot, steps_to
+from experiments.plot import plt
+from experiments.report import PANELS, finish_panels, mean_se, median_steps, steps_to
 
 
 def load_folder(folder: str) -> list[dict[str, np.ndarray]]:
@@ -102,7 +103,6 @@ def seed_curves(seeds: list[dict], key: str) -> tuple[np.ndarray, np.ndarray, np
 
 
 def plot(folders: dict[str, list[dict]], path: str, title: str) -> None:
-    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     for (key, _), ax in zip(PANELS, axes, strict=True):
         for label, seeds in folders.items():

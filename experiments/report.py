@@ -28,7 +28,7 @@ import warnings
 
 import numpy as np
 
-from experiments.plot import curriculum_panels, env_map
+from experiments.plot import curriculum_panels, env_map, plt  # plt: on the Agg backend
 from experiments.records import evaluations, load_records, logged_goals
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
@@ -210,7 +210,6 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
 
 
 def _plot(curves: dict, path: str, label: str) -> None:
-    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     n = min(len(r) for r in curves.values())
     x = np.array([r["env_steps"] for r in next(iter(curves.values()))[:n]], float)
@@ -233,7 +232,6 @@ def _plot_critics(curves: dict, path: str, label: str) -> None:
     with_q = {m: rows for m, rows in with_q.items() if rows}
     if not with_q:
         return
-    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 3.6))
     for i, (m, rows) in enumerate(with_q.items()):
         x = [r["env_steps"] for r in rows]
@@ -257,23 +255,12 @@ def finish_panels(fig, axes, path: str, title: str) -> None:
     save(fig, path, title)
 
 
-def pyplot():
-    """matplotlib's pyplot on the file-only Agg backend (imported here, not at the top, so
-    that the tables need no matplotlib)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def save(fig, path: str, title: str) -> None:
     """Title, layout, a 110-dpi PNG at `path`; closes the figure."""
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    pyplot().close(fig)
+    plt.close(fig)
 
 
 def main() -> None:
