@@ -124,17 +124,17 @@ def restore(run_dir: str, target: Any, step: int | None = None,
 def _check_tree(path: str, saved: dict, wanted: dict) -> None:
     """CheckpointError unless the flat trees (key path → leaf with a shape) of the checkpoint
     and of the run hold the same leaves at the same shapes; names up to 3 of each difference."""
-    only_saved, only_run = sorted(set(saved) - set(wanted)), sorted(set(wanted) - set(saved))
-    shapes = [("/".join(k), tuple(saved[k].shape), tuple(wanted[k].shape))
+    name = "/".join
+    only_saved = [name(k) for k in sorted(set(saved) - set(wanted))]
+    only_run = [name(k) for k in sorted(set(wanted) - set(saved))]
+    shapes = [(name(k), tuple(saved[k].shape), tuple(wanted[k].shape))
               for k in sorted(set(saved) & set(wanted))
               if tuple(saved[k].shape) != tuple(wanted[k].shape)]
     if only_saved or only_run or shapes:
         raise CheckpointError(
             f"checkpoint {path!r} does not match the run:"
-            + (f" leaves only in the checkpoint {['/'.join(k) for k in only_saved[:3]]}"
-               if only_saved else "")
-            + (f" leaves only in the run {['/'.join(k) for k in only_run[:3]]}"
-               if only_run else "")
+            + (f" leaves only in the checkpoint {only_saved[:3]}" if only_saved else "")
+            + (f" leaves only in the run {only_run[:3]}" if only_run else "")
             + (f" shapes (leaf, checkpoint, run) {shapes[:3]}" if shapes else ""))
 
 

@@ -20,6 +20,12 @@
 # member's metrics, config and the summaries, re-packed every 20 s; at the end jax_cache.tgz,
 # the compiled programs (over 15 MiB in parts jax_cache.tgz.00, .01, … of 15 MiB, at most 4,
 # so that each comes back from a machine that returns files of up to 16 MiB).
+# DETACH=SECONDS starts the programs as processes of their own session that outlive this
+# script, each with that time limit for its whole run (compilation included); the script then
+# watches them until END and returns, leaving them running. A later invocation with the same
+# WORK finds them running (their PID file in WORK) and watches again, so one program of 1M
+# Ant steps runs as one process (one compilation, no checkpoint reloads) across several
+# invocations of END seconds each. Their logs stay in WORK and are copied to OUT.
 # CACHE_IN=path/to/jax_cache.tgz (or its parts' common name) unpacks such an archive into the
 # cache first, so that a fresh machine with the same card type skips the
 # compiles of the same programs (same code, RUNS and EXTRA; a sweep with --compile-threads,
@@ -72,11 +78,14 @@ CARDS=$(( NGPU > 0 ? NGPU : 1 ))  # no nvidia-smi (a CPU dry run): one device
 PER_CARD=$(( (${#todo[@]} + CARDS - 1) / CARDS ))
 FRAC=$(python3 -c "print(round(0.9 / $PER_CARD, 2))")
 nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
-LIMIT=$((END - SECONDS - ${RESERVE:-70}))
+LIMIT=${DETACH:-$((END - SECONDS - ${RESERVE:-70}))}
 echo "${#todo[@]} programs on $CARDS card(s), sweep time limit ${LIMIT} s"
+# A detached program's PID file names a process still running: that program is watched, not started.
+running() { [ -f "$1/PID" ] && kill -0 "$(cat "$1/PID")" 2>/dev/null; }
 sync_out() {
   (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
     -o -name curves.png -o -name config.json -o -name hparams.json \) | tar -czf "$OUT/sw.tgz" -T -)
+  [ -n "${DETACH:-}" ] && for log in "$WORK"/*.log; do [ -e "$log" ] && cp "$log" "$OUT/"; done
 }
 i=0
 for run in "${todo[@]}"; do
@@ -91,15 +100,38 @@ for run in "${todo[@]}"; do
   else
     where="--out $dir"
   fi
-  (env $gpu XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
-     --env "$env" --preset "$preset" --seeds "${SEEDS:-5}" --total-env-steps "$steps" \
+  if running "$dir"; then echo "$n: running since an earlier call, watched"; continue; fi
+  log="$OUT/$n.log"
+  [ -n "${DETACH:-}" ] && log="$WORK/$n.log"
+  cmd="env $gpu XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
+     --env $env --preset $preset --seeds ${SEEDS:-5} --total-env-steps $steps \
      --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
-     --curriculum "${cur:-outpace}" --checkpoint-every 100000000 --time-limit-s "$LIMIT" \
-     $where ${EXTRA:-} ${flags//+/ } >> "$OUT/$n.log" 2>&1
-   grep -q "time limit" <(tail -c 4000 "$OUT/$n.log") || touch "$dir/DONE") &
+     --curriculum ${cur:-outpace} --checkpoint-every 100000000 --time-limit-s $LIMIT \
+     $where ${EXTRA:-} ${flags//+/ } >> $log 2>&1
+   grep -q 'time limit' <(tail -c 4000 $log) || touch $dir/DONE"
+  if [ -n "${DETACH:-}" ]; then
+    mkdir -p "$dir"
+    setsid bash -c "$cmd" > /dev/null 2>&1 < /dev/null &
+    echo $! > "$dir/PID"
+  else
+    bash -c "$cmd" &
+  fi
 done
-while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
-wait
+if [ -n "${DETACH:-}" ]; then
+  # Watch until every program has ended or END is near (what is left for the packing below).
+  while [ $SECONDS -lt $((END - 30)) ]; do
+    alive=0
+    for run in "${todo[@]}"; do
+      IFS=: read -r env preset steps cur flags <<< "$run"
+      running "$WORK/$(name "$env" "$preset" "$cur" "$flags")" && alive=1
+    done
+    [ $alive = 1 ] || break
+    sleep 20; sync_out
+  done
+else
+  while [ -n "$(jobs -r)" ]; do sleep 20; sync_out; done
+  wait
+fi
 sync_out
 if (cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .); then
   size=$(stat -c %s "$OUT/jax_cache.tgz")
@@ -112,5 +144,6 @@ fi
 for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur flags <<< "$run"
   n=$(name "$env" "$preset" "$cur" "$flags")
-  echo "== $n"; tr '\r' '\n' < "$OUT/$n.log" | grep -v "warp" | tail -n 9
+  echo "== $n"; running "$WORK/$n" && echo "(still running)"
+  tr '\r' '\n' < "$OUT/$n.log" | grep -v "warp" | tail -n 9
 done
