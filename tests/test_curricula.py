@@ -179,12 +179,14 @@ def test_outpace_propose_unchanged(base_states):
     assert not np.array_equal(np.asarray(got_state.goals), np.asarray(state.goals))
 
 
-def test_outpace_diagnostics_describe_the_matched_states(base_states):
+@pytest.mark.parametrize("form", ["paper", "official"])
+def test_outpace_diagnostics_describe_the_matched_states(base_states, form):
     """The proposal's diagnostics against numpy on the same pool: the pool's size, its
     candidates' nearest approach to the final goal, and p and v of the states the goals were
     taken from (found by searching the candidates for each goal) against the valid maxima;
-    p and v recomputed as the proposal computes them (same keys)."""
-    prog = Program(TINY)
+    p and v recomputed as the proposal computes them (same keys). v is the cost form's (raw
+    −f(ag₀, s) in the official form) and, logged in every form, anchored at f(s, s)."""
+    prog = Program(dataclasses.replace(TINY, cost_form=form))
     state = jax.device_put(base_states[1])
     got_state, m = jax.jit(prog.propose)(state)
     m = jax.device_get(m)
@@ -204,10 +206,13 @@ def test_outpace_diagnostics_describe_the_matched_states(base_states):
         jax.random.choice(k1, state.outcomes.shape[0], (prog.config.num_goals,), replace=False)]
     p = np.asarray(prog.p_cnml(state, jnp.concatenate([flat, goals_plus]), k2))[: len(flat)]
     start = jnp.broadcast_to(state.pool.ag[:, :1], cand.shape).reshape(flat.shape)
-    v = -potential.value(state.potential, prog.scale_goal(start), prog.scale_goal(flat))
-    v = np.asarray(v + potential.value(state.potential, prog.scale_goal(flat),
-                                       prog.scale_goal(flat)))  # TINY: the paper's form
-    p, v = p.reshape(dist.shape), v.reshape(dist.shape)
+    raw = np.asarray(-potential.value(state.potential, prog.scale_goal(start),
+                                      prog.scale_goal(flat)))
+    anchored = raw + np.asarray(potential.value(state.potential, prog.scale_goal(flat),
+                                                prog.scale_goal(flat)))
+    v = raw if form == "official" else anchored
+    p, v, anchored = (x.reshape(dist.shape) for x in (p, v, anchored))
+    assert not np.allclose(raw, anchored.ravel(), rtol=1e-3)  # the two forms' v differ here
     where = []
     for g in np.asarray(got_state.goals, np.float64):
         hit = np.argwhere(np.all(np.abs(cand - g) < 1e-6, axis=-1) & valid[:, None])
@@ -216,8 +221,12 @@ def test_outpace_diagnostics_describe_the_matched_states(base_states):
     pk, sk = np.asarray(where).T
     np.testing.assert_allclose(m["curriculum/goal_p"], p[pk, sk].mean(), rtol=1e-5)
     np.testing.assert_allclose(m["curriculum/goal_v"], v[pk, sk].mean(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m["curriculum/goal_v_anchored"], anchored[pk, sk].mean(),
+                               rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(m["curriculum/candidate_p_max"], p[valid].max(), rtol=1e-5)
     np.testing.assert_allclose(m["curriculum/candidate_v_max"], v[valid].max(), rtol=1e-5)
+    np.testing.assert_allclose(m["curriculum/candidate_v_anchored_max"], anchored[valid].max(),
+                               rtol=1e-5)
     # An empty pool: the old goals stay and every diagnostic is 0 (finite: a sweep would mark
     # a non-finite metric as a failed member).
     empty = state.replace(pool=state.pool.replace(valid=jnp.zeros_like(state.pool.valid)))
@@ -225,7 +234,8 @@ def test_outpace_diagnostics_describe_the_matched_states(base_states):
     np.testing.assert_array_equal(kept.goals, np.asarray(state.goals))
     assert {k: float(v) for k, v in m0.items() if k != "curriculum/cost"} == dict.fromkeys(
         ["curriculum/pool_size", "curriculum/pool_to_final_min", "curriculum/goal_p",
-         "curriculum/candidate_p_max", "curriculum/goal_v", "curriculum/candidate_v_max"], 0.0)
+         "curriculum/candidate_p_max", "curriculum/goal_v", "curriculum/candidate_v_max",
+         "curriculum/goal_v_anchored", "curriculum/candidate_v_anchored_max"], 0.0)
 
 
 # ---- none ------------------------------------------------------------------------------------

@@ -42,19 +42,22 @@ class Outpace(Curriculum):
         p_cand, p_goals = p_all[: P * S], p_all[P * S:]
         start = jnp.broadcast_to(state.pool.ag[:, :1], (P, S, G)).reshape(P * S, G)
 
-        def v_of(s0: jax.Array, s: jax.Array) -> jax.Array:  # temporal distance s0 → s
+        def v_of(s0: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
+            """The temporal distance s0 → s: as the cost form takes it, and anchored at
+            f(s, s) (the paper's; see TrainConfig.cost_form)."""
             s = program.scale_goal(s)
-            v = -potential.value(state.potential, program.scale_goal(s0), s)
-            if cfg.cost_form != "official":  # anchored at f(s, s): see TrainConfig.cost_form
-                v = v + potential.value(state.potential, s, s)
-            return v
+            raw = -potential.value(state.potential, program.scale_goal(s0), s)
+            anchored = raw + potential.value(state.potential, s, s)
+            return (raw if cfg.cost_form == "official" else anchored), anchored
 
         v_goals = None
         if cfg.cost_v_cap:  # the G+ examples' own distance from the pool's mean start
             w = state.pool.valid.astype(jnp.float32)[:, None]
             s0 = jnp.sum(state.pool.ag[:, 0] * w, axis=0) / jnp.maximum(jnp.sum(w), 1.0)
-            v_goals = v_of(jnp.broadcast_to(s0, goals_plus.shape), goals_plus)
-        v_cand = v_of(start, flat)
+            v_goals, _ = v_of(jnp.broadcast_to(s0, goals_plus.shape), goals_plus)
+        # The anchored v is logged in every form: in the official form's log it tells how
+        # Eq. 11's temporal-distance term would have weighed the same candidates.
+        v_cand, v_anchored = v_of(start, flat)
         cost = curriculum.goal_costs(p_cand, v_cand, p_goals, state.hp.L,
                                      cost=cfg.cost, form=cfg.cost_form,
                                      f_scale=program.c.max_dis * (1.0 - state.hp.gamma),
@@ -68,17 +71,18 @@ class Outpace(Curriculum):
         total = jnp.where(any_valid, total, 0.0)  # all-+inf costs otherwise
         metrics = {"curriculum/cost": total,
                    **_diagnostics(program, states, state.pool.valid, p_cand.reshape(P, S),
-                                  v_cand.reshape(P, S), traj, step)}
+                                  v_cand.reshape(P, S), v_anchored.reshape(P, S), traj, step)}
         return state.replace(goals=goals, rng=rng), metrics
 
 
 def _diagnostics(program: Program, states: jax.Array, valid: jax.Array, p: jax.Array,
-                 v: jax.Array, traj: jax.Array, step: jax.Array) -> dict:
+                 v: jax.Array, v_anchored: jax.Array, traj: jax.Array, step: jax.Array) -> dict:
     """What a proposal chose from, so that a run's log tells why its goals moved or fell back:
     the pool's size and how near to the final goal its candidates get, and the CNML term p
     (p_CNML(e=1|s)) and the temporal distance v from the trajectory's start (the cost's, before
-    the official form's min-max scaling) of the matched states against the best of all valid
-    candidates. states [P, S, G]; valid [P]; p, v [P, S]; traj, step [K]
+    the official form's min-max scaling; and anchored, as Eq. 11 takes it) of the matched states
+    against the best of all valid candidates. states [P, S, G]; valid [P];
+    p, v, v_anchored [P, S]; traj, step [K]
     (`curriculum.match_states`). All 0 while no trajectory is valid (pool_size 0): a
     non-finite metric marks a sweep member failed."""
     ok = jnp.broadcast_to(valid[:, None], p.shape)
@@ -96,4 +100,6 @@ def _diagnostics(program: Program, states: jax.Array, valid: jax.Array, p: jax.A
             "curriculum/goal_p": matched(p),
             "curriculum/candidate_p_max": over_valid(p, jnp.max, -jnp.inf),
             "curriculum/goal_v": matched(v),
-            "curriculum/candidate_v_max": over_valid(v, jnp.max, -jnp.inf)}
+            "curriculum/candidate_v_max": over_valid(v, jnp.max, -jnp.inf),
+            "curriculum/goal_v_anchored": matched(v_anchored),
+            "curriculum/candidate_v_anchored_max": over_valid(v_anchored, jnp.max, -jnp.inf)}
