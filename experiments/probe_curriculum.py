@@ -225,7 +225,9 @@ def print_rewards(program: Program, st: TrainState, key: jax.Array, n: int = 200
 
 
 # The proposal diagnostics `goal_history` summarises per window (median over its rounds).
-DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/pool_to_final_min")
+DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/goal_v",
+               "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
+               "curriculum/candidate_v_anchored_max", "curriculum/pool_to_final_min")
 
 
 def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dict]:

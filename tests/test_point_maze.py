@@ -685,9 +685,11 @@ def test_probe_goal_history_by_window():
         {"env_steps": 200, "goals": at(0, 2, 2), "eval/success_rate": 0.3},
         {"env_steps": 300, "goals": at(0, 0, 1)},
         {"env_steps": 1000, "goals": at(0, 3, 3), "curriculum/goal_p": 0.2,
-         "curriculum/candidate_p_max": 0.9, "curriculum/pool_to_final_min": 3.0},
+         "curriculum/candidate_p_max": 0.9, "curriculum/pool_to_final_min": 3.0,
+         "curriculum/goal_v_anchored": 10.0},
         {"env_steps": 1100, "curriculum/goal_p": 0.4, "curriculum/candidate_p_max": 0.5,
-         "curriculum/pool_to_final_min": 1.0},  # the next window of 1,000 steps
+         "curriculum/pool_to_final_min": 1.0, "curriculum/goal_v_anchored": 20.0},
+        # the second record opens the next window of 1,000 steps; neither logs goal_v
         {"env_steps": 1500, "eval/success_rate": 1.0},
         {"env_steps": 1600, "eval/success_rate": 0.5},
     ]
@@ -703,6 +705,7 @@ def test_probe_goal_history_by_window():
     assert rows[1]["goal_p"] == pytest.approx(0.3)
     assert rows[1]["candidate_p_max"] == pytest.approx(0.7)
     assert rows[1]["pool_to_final_min"] == pytest.approx(2.0)
+    assert rows[1]["goal_v_anchored"] == pytest.approx(15.0) and np.isnan(rows[1]["goal_v"])
 
 
 def test_probe_history_from_the_log_alone(tmp_path, capsys):
