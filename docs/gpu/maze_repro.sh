@@ -20,7 +20,7 @@
 # member's metrics, config and the summaries, re-packed every 20 s; at the end jax_cache.tgz,
 # the compiled programs (over 15 MiB in parts jax_cache.tgz.00, .01, … of 15 MiB, at most 4,
 # so that each comes back from a machine that returns files of up to 16 MiB).
-# DETACH=SECONDS starts the programs as processes of their own session that outlive this
+# DETACH=SECONDS starts the programs as detached processes (setsid) that outlive this
 # script, each with that time limit for its whole run (compilation included); the script then
 # watches them until END and returns, leaving them running. A later invocation with the same
 # WORK finds them running (their PID file in WORK) and watches again, so one program of 1M
