@@ -4,15 +4,17 @@
 Prints, for one member of a one-setting sweep: how close the pool's candidate states come to
 the final goal and p_CNML(e=1|s) on them by distance band; the proposed goals' distances; and
 the proposal recomputed from the same state (same p_CNML draw) without and with
-`cost_v_cap`, so that a curriculum that stalls next to the final goal can be told apart:
-no candidate there (the pool has not got there), or candidates there that the cost ranks below
-others (p_CNML saturated, the temporal-distance term deciding).
+`cost_v_cap`, by the temporal-distance term alone, and both in the other cost form, so that a
+curriculum that stalls next to the final goal can be told apart: no candidate there (the pool
+has not got there), or candidates there that the cost ranks below others (p_CNML saturated,
+the temporal-distance term deciding).
 
 On a maze, `--path` prints the same by position along the corridor from the start to the final
 goal (a stall far from the final goal, e.g. at a corner of the Spiral, shows there and not in
 the distance bands): candidates, p_CNML and the main buffer's achieved goals per 4 units of
-path, p_CNML and the temporal distance from the start on the corridor's centre line, and the
-goals' path positions (proposed, and re-proposed as above). `--cnml-hidden 512 512` (or
+path, p_CNML and the temporal distance from the start (both cost forms') on the corridor's
+centre line, and the goals' path positions (proposed, and re-proposed as above).
+`--cnml-hidden 512 512` (or
 `--cnml-outer-points 1023`) first retrains meta-NML from a fresh initialisation at that width
 (outer set) on the state's own data (as many epochs as the run had made, or `--cnml-epochs`),
 to tell a trait of the classifier's settings from one of the data; `--balanced-negatives 1.0`
@@ -163,12 +165,14 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
     pts = np.stack([np.interp(s, cum, line[:, 0]), np.interp(s, cum, line[:, 1])], axis=1)
     pts = jnp.asarray(pts, jnp.float32)
     p_line = np.asarray(program.p_cnml(st, pts, key))
-    # the official cost's temporal distance from the start, −f(ag₀ = start, s), unscaled
-    start = program.scale_goal(jnp.broadcast_to(pts[0], pts.shape))
-    v_line = -np.asarray(potential.value(st.potential, start, program.scale_goal(pts)))
-    print("on the centre line (position: p, −f(start, s)): "
-          + " ".join(f"{a:.0f}: {q:.2f}, {v:.2f}"
-                     for a, q, v in zip(s, p_line, v_line, strict=True)))
+    # the temporal distance from the start: the official cost's −f(ag₀ = start, s), unscaled,
+    # and the paper's, anchored at f(s, s) (TrainConfig.cost_form)
+    start, scaled = program.scale_goal(jnp.broadcast_to(pts[0], pts.shape)), program.scale_goal(pts)
+    v_line = -np.asarray(potential.value(st.potential, start, scaled))
+    v_anchored = v_line + np.asarray(potential.value(st.potential, scaled, scaled))
+    print("on the centre line (position: p, −f(start, s), −f(start, s) + f(s, s)): "
+          + " ".join(f"{a:.0f}: {q:.2f}, {v:.2f}, {w:.2f}"
+                     for a, q, v, w in zip(s, p_line, v_line, v_anchored, strict=True)))
     for name, goals in {"state": st.goals, **reproposed}.items():
         print(f"goals' path positions, {name}:",
               " ".join(f"{a:.1f}" for a in np.sort(path_position(line, goals))))
@@ -308,13 +312,17 @@ def restore_member(run_dir: str, member: int,
 
 def proposals(program: Program, st: TrainState,
               make: Callable[[TrainConfig], Program] = Program) -> dict[str, np.ndarray]:
-    """The goals [K, G] the curriculum proposes from st without and with the cap, and by the
-    temporal-distance term alone (the same state, hence the same p_CNML draw); `make` builds
-    each variant's program from its config (the probe's own program class, so that its
-    negatives stay what they were)."""
+    """The goals [K, G] the curriculum proposes from st without and with the cap, by the
+    temporal-distance term alone, and both again in the other cost form (paper ↔ official:
+    what Eq. 11 or the reference's cost would pick from the same pool; the same state, hence
+    the same p_CNML draw); `make` builds each variant's program from its config (the probe's
+    own program class, so that its negatives stay what they were)."""
+    other = "paper" if program.config.cost_form == "official" else "official"
     out = {}
     for name, change in (("no cap", {"cost_v_cap": False}), ("cap", {"cost_v_cap": True}),
-                         ("f term only", {"cost": "only_f"})):
+                         ("f term only", {"cost": "only_f"}),
+                         (f"{other} form", {"cost_form": other, "cost_v_cap": False}),
+                         (f"{other} form, f term only", {"cost_form": other, "cost": "only_f"})):
         prog = make(dataclasses.replace(program.config, **change))
         out[name] = np.asarray(prog.propose(st)[0].goals)
     return out

@@ -768,10 +768,18 @@ def test_probe_reproposals_keep_the_program_class():
 
     base = Stub(TrainConfig(env="PointUMaze"))
     out = proposals(base, None, Stub)
-    assert {k: v[0, 0] for k, v in out.items()} == {"no cap": 2, "cap": 3, "f term only": 4}
-    changed = [{f.name for f in dataclasses.fields(c) if getattr(c, f.name)
-                != getattr(base.config, f.name)} for c in made[1:]]
-    assert changed == [set(), {"cost_v_cap"}, {"cost"}]
+    assert {k: v[0, 0] for k, v in out.items()} == {
+        "no cap": 2, "cap": 3, "f term only": 4, "official form": 5,
+        "official form, f term only": 6}
+    changed = [{f.name: getattr(c, f.name) for f in dataclasses.fields(c)
+                if getattr(c, f.name) != getattr(base.config, f.name)} for c in made[1:]]
+    assert changed == [{}, {"cost_v_cap": True}, {"cost": "only_f"}, {"cost_form": "official"},
+                       {"cost_form": "official", "cost": "only_f"}]
+    # an official-form run's other form is the paper's
+    made.clear()
+    official = Stub(TrainConfig(env="PointUMaze", cost_form="official"))
+    assert list(proposals(official, None, Stub))[3:] == ["paper form", "paper form, f term only"]
+    assert made[4].cost_form == made[5].cost_form == "paper"  # made[0]: the run's program
 
 
 @pytest.mark.parametrize("argv, match", [
