@@ -131,8 +131,7 @@ def init_members(program: Program, mems: list[sw.Member], sharding: jax.sharding
     """The Runner over `mems` and their initial TrainState (leading member axis, laid out by
     `sharding`); refuses, before allocating, a program whose states do not fit the devices."""
     runner = Runner(program, batched=True, sharding=sharding, members=members)
-    hp = sw.stack_hparams(program.default_hparams(), mems)
-    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    keys, hp = sw.member_inputs(program.default_hparams(), mems)
     one_hp = jax.tree.map(lambda x: x[0], hp)
     sw.check_memory(sw.state_bytes(program.init, keys[0], one_hp), len(mems))
     keys, hp = sw.put_members((keys, hp), sharding)

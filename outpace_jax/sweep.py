@@ -147,6 +147,12 @@ def stack_hparams(base: HParams, members_: list[Member]) -> HParams:
     return HParams(**{k: jnp.asarray(np.stack([r[k] for r in rows])) for k in rows[0]})
 
 
+def member_inputs(base: HParams, members_: list[Member]) -> tuple[jax.Array, HParams]:
+    """The members' init inputs: keys [M, 2] (each member's seed) and `stack_hparams`'s [M]."""
+    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in members_])
+    return keys, stack_hparams(base, members_)
+
+
 def member_sharding(n_members: int) -> NamedSharding:
     """Shard the leading member axis over every device of every process (n_members must divide
     evenly). jax.devices() lists the devices in process order, so process p holds a contiguous

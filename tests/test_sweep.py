@@ -38,12 +38,6 @@ def test_memory_guard_message():
         sw.check_memory(per_member=2**50, n_members=4)
 
 
-def _member_inputs(program: Program, mems: list[sw.Member]):
-    """The members' init inputs as the sweep builds them: (keys [M, 2], stacked hparams)."""
-    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
-    return keys, sw.stack_hparams(program.default_hparams(), mems)
-
-
 def test_one_device_sweep_state_keeps_its_sharding():
     """On a one-device mesh (a sweep on one GPU) XLA labels a piece's outputs replicated unless
     the piece says otherwise: the same bytes under another sharding, but a piece first called
@@ -55,7 +49,8 @@ def test_one_device_sweep_state_keeps_its_sharding():
     one = Mesh(np.asarray(jax.devices()[:1]), ("sweep",))
     sharding = NamedSharding(one, PartitionSpec("sweep"))
     runner = Runner(program, batched=True, sharding=sharding)
-    state = runner.init(*jax.device_put(_member_inputs(program, mems), sharding))
+    inputs = sw.member_inputs(program.default_hparams(), mems)
+    state = runner.init(*jax.device_put(inputs, sharding))
     state, _ = runner.train_round(state, schedule(TINY, 0))
     moved = [jax.tree_util.keystr(path) for path, leaf in jax.tree_util.tree_leaves_with_path(state)
              if leaf.sharding != sharding]
@@ -75,7 +70,7 @@ def test_sharded_sweep_matches_unsharded():
     state and the physics per step."""
     program = Program(TINY)
     mems = sw.members(2, [{"sac_lr": 1e-4}, {"sac_lr": 3e-4}], n_devices=4)
-    keys, hp = _member_inputs(program, mems)
+    keys, hp = sw.member_inputs(program.default_hparams(), mems)
     sharding = sw.member_sharding(len(mems))
     runner = Runner(program, batched=True, sharding=sharding)
     state = runner.init(*jax.device_put((keys, hp), sharding))
@@ -115,7 +110,7 @@ def test_member_equals_same_seed_alone():
     (≈ lr · sign(g)) can turn that into up to lr = 3e-4 on a parameter whose gradient is ≈ 0."""
     program = Program(TINY)
     mems = sw.members(2, [{"sac_lr": 1e-4}, {"sac_lr": 3e-4}], n_devices=1)
-    keys, hp = _member_inputs(program, mems)
+    keys, hp = sw.member_inputs(program.default_hparams(), mems)
     batched, alone = Runner(program, batched=True), Runner(program)
     i = 3
     state = batched.init(keys, hp)

@@ -42,7 +42,6 @@ def check(part: str) -> None:
     if part not in ("member", "sharded"):
         raise ValueError(f"part {part!r}: expected 'member' or 'sharded'")
     import jax
-    import jax.numpy as jnp
 
     jax.config.update("jax_numpy_rank_promotion", "raise")
     from outpace_jax import sweep as sw
@@ -52,8 +51,7 @@ def check(part: str) -> None:
     assert jax.device_count() == 4, jax.devices()
     program = Program(TINY)
     mems = sw.members(2, [{"sac_lr": 1e-4}, {"sac_lr": 3e-4}], n_devices=4)
-    hp = sw.stack_hparams(program.default_hparams(), mems)
-    keys = jnp.stack([jax.random.PRNGKey(m.seed) for m in mems])
+    keys, hp = sw.member_inputs(program.default_hparams(), mems)
     sharding = sw.member_sharding(len(mems))
     mapped = Runner(program, batched=True, members="map")
     i = 3
