@@ -88,6 +88,7 @@ sync_out() {
   [ -n "${DETACH:-}" ] && for log in "$WORK"/*.log; do [ -e "$log" ] && cp "$log" "$OUT/"; done
 }
 i=0
+dirs=()
 for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur flags <<< "$run"
   n=$(name "$env" "$preset" "$cur" "$flags")
@@ -100,6 +101,7 @@ for run in "${todo[@]}"; do
   else
     where="--out $dir"
   fi
+  dirs+=("$dir")
   if running "$dir"; then echo "$n: running since an earlier call, watched"; continue; fi
   log="$OUT/$n.log"
   [ -n "${DETACH:-}" ] && log="$WORK/$n.log"
@@ -121,10 +123,7 @@ if [ -n "${DETACH:-}" ]; then
   # Watch until every program has ended or END is near (what is left for the packing below).
   while [ $SECONDS -lt $((END - 30)) ]; do
     alive=0
-    for run in "${todo[@]}"; do
-      IFS=: read -r env preset steps cur flags <<< "$run"
-      running "$WORK/$(name "$env" "$preset" "$cur" "$flags")" && alive=1
-    done
+    for dir in "${dirs[@]}"; do running "$dir" && alive=1; done
     [ $alive = 1 ] || break
     sleep 20; sync_out
   done
