@@ -391,6 +391,8 @@ class Program:
                 st, m, cm = self._sac_blocks(st, k)
                 return (inner, st), (jax.tree.map(lambda *r: jnp.stack(r), *recs), (m, cm))
 
+            # From here `state` holds the learner after the round's updates; `start` the one
+            # the round began with (what the evaluation's episodes acted with).
             (carry, state), (recs, (m, cm)) = jax.lax.scan(
                 chunk, (init, state.replace(rng=jax.random.fold_in(state.rng, 1))),
                 jax.tree.map(lambda x: x.reshape(T // c, c, *x.shape[1:]), xs))
@@ -399,7 +401,7 @@ class Program:
         (es, reached, _, first, hit), (raw, ag, goal, act, jumped) = carry, recs
         eval_metrics = {}
         if evaluate:
-            eval_metrics = self._eval_metrics(state, hit, es.info["achieved_goal"][E:])
+            eval_metrics = self._eval_metrics(start, hit, es.info["achieved_goal"][E:])
             es = jax.tree.map(lambda x: x[:E], es)
         # [T, E, ...] → [E, T, ...], final state appended to obs and ag.
         raw = jnp.concatenate([raw, es.obs[None, :, : self.O]], axis=0).swapaxes(0, 1)
