@@ -23,7 +23,8 @@ space instead of uniformly over the main buffer (a pile-up of visits then no lon
 `--history 25000` prints only, per window of that many env steps, where the rounds' curriculum
 goals stood along the corridor, so that a curriculum that advances and falls back shows as
 such, with the proposals' own account where the run logged it (the matched states' p_CNML,
-the best candidate's, and the pool's nearest approach to the final goal); it reads the member's
+the best candidate's, and the pool's nearest approach to the final goal) and the largest
+fall-back (`--until N`: over the first N env steps only); it reads the member's
 metrics.jsonl and config.json alone (no checkpoint needed, so it also works on a running
 sweep).
 `--rewards` prints instead where SAC's positive rewards come from: on main-buffer rows drawn as
@@ -265,9 +266,28 @@ def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dic
     return rows
 
 
-def print_history(run_dir: str, member: int, window: int) -> None:
+FALL_BACK_ROUNDS = 5  # rounds averaged before a drop counts: one round's outlier is no fall-back
+
+
+def fall_back(steps: np.ndarray, position: np.ndarray,
+              rounds: int = FALL_BACK_ROUNDS) -> dict[str, float]:
+    """How far a curriculum fell back along the corridor: from the rounds' env steps [R] and
+    median goal path positions [R] (in order), the mean of each `rounds` consecutive rounds,
+    and its largest drop below the running maximum of those means ("drop", at the env steps
+    "at" of the window's last round), with the last window's mean ("end"). nan where there
+    are fewer than `rounds` rounds."""
+    if len(position) < rounds:
+        return {"drop": float("nan"), "at": float("nan"), "end": float("nan")}
+    mean = np.convolve(position, np.ones(rounds) / rounds, mode="valid")
+    drop = np.maximum.accumulate(mean) - mean
+    i = int(np.argmax(drop))
+    return {"drop": float(drop[i]), "at": float(steps[rounds - 1 + i]), "end": float(mean[-1])}
+
+
+def print_history(run_dir: str, member: int, window: int, until: int | None = None) -> None:
     """The curriculum goals' path positions per `window` env steps, from the member's log and
-    config alone."""
+    config alone, and its largest fall-back (`fall_back`); only the rounds up to `until` env
+    steps where given (to set runs of different lengths side by side)."""
     logs = member_dirs(run_dir)
     if not 0 <= member < len(logs):
         raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
@@ -277,7 +297,9 @@ def print_history(run_dir: str, member: int, window: int) -> None:
     except checkpoint.CheckpointError as e:
         raise SystemExit(str(e)) from e
     line = maze_corridor(make_env(config), config.env, "--history")
-    rows = goal_history(line, load_records(member_dir), window)
+    records = [r for r in load_records(member_dir)
+               if until is None or int(r["env_steps"]) <= until]
+    rows = goal_history(line, records, window)
     total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
     names = [k.split("/")[1] for k in DIAGNOSTICS]
     extra = [n for n in names if any(np.isfinite(r[n]) for r in rows)]  # logged by the run
@@ -291,6 +313,13 @@ def print_history(run_dir: str, member: int, window: int) -> None:
         print(f"| {r['from']:,}–{r['to']:,} | {r['rounds']} | {r['median']:.1f} | "
               f"{r['max']:.1f} | {r['farthest']:.1f} | {r['eval']:.1f} |"
               + "".join(f" {r[n]:.3g} |" for n in extra))
+    rounds = [r for r in records if "goals" in r]
+    fb = fall_back(np.array([int(r["env_steps"]) for r in rounds]),
+                   np.array([np.median(path_position(line, np.asarray(r["goals"])))
+                             for r in rounds]))
+    print(f"largest fall-back (drop of the {FALL_BACK_ROUNDS}-round mean of the rounds' median "
+          f"goal below its running maximum): {fb['drop']:.1f} at {fb['at']:,.0f} env steps; "
+          f"the last {FALL_BACK_ROUNDS} rounds' mean: {fb['end']:.1f}")
 
 
 def restore_member(run_dir: str, member: int,
@@ -347,6 +376,8 @@ def main() -> None:
     ap.add_argument("--history", type=int, default=None, metavar="ENV_STEPS",
                     help="only the goals' path positions per window of this many env steps, "
                     "from the member's log (no checkpoint needed)")
+    ap.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",
+                    help="with --history: only the rounds up to this many env steps")
     ap.add_argument("--rewards", action="store_true",
                     help="only where SAC's positive rewards come from (see the module doc)")
     ap.add_argument("--step", type=int, default=None,
@@ -354,6 +385,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.history is not None and args.history < 1:
         raise SystemExit(f"--history {args.history}: must be ≥ 1")
+    if args.until is not None and (args.history is None or args.until < 1):
+        raise SystemExit(f"--until {args.until}: needs --history and must be ≥ 1")
     if args.balanced_negatives is not None and not args.balanced_negatives > 0:
         raise SystemExit(f"--balanced-negatives {args.balanced_negatives}: must be > 0")
     if args.cnml_epochs is not None and args.cnml_epochs < 1:
@@ -369,7 +402,7 @@ def main() -> None:
         if on and given:
             raise SystemExit(f"{mode} prints only its own table; drop {', '.join(given)}")
     if args.history:
-        print_history(args.run_dir, args.member, args.history)
+        print_history(args.run_dir, args.member, args.history, args.until)
         return
     try:
         program, st = restore_member(args.run_dir, args.member, args.step)

@@ -730,8 +730,35 @@ def test_probe_history_from_the_log_alone(tmp_path, capsys):
     out = capsys.readouterr().out
     median = np.median([arc[2], arc[3]])
     assert f"| 0–1,000 | 2 | {median:.1f} | {arc[3]:.1f} | {arc[3]:.1f} | 0.5 |" in out
+    assert "largest fall-back" in out and ": nan at nan env steps" in out  # 2 rounds < 5
+    print_history(str(tmp_path), 0, 1000, until=100)  # the first round only
+    out = capsys.readouterr().out
+    assert f"| 0–1,000 | 1 | {arc[2]:.1f} | {arc[2]:.1f} | {arc[2]:.1f} | nan |" in out
     with pytest.raises(SystemExit, match="holds 1 member logs"):
         print_history(str(tmp_path), 1, 1000)
+
+
+def test_probe_fall_back_against_a_loop():
+    """The largest fall-back: a plain loop over the windows of 5 rounds' means, each against
+    the best mean before it, on a random walk with a planted retreat."""
+    from experiments.probe_curriculum import fall_back
+
+    rng = np.random.default_rng(0)
+    pos = np.concatenate([np.linspace(0, 16, 40), np.linspace(16, 6, 10), np.linspace(6, 24, 30)])
+    pos = pos + rng.normal(0, 0.5, pos.shape)
+    steps = 6000 * np.arange(1, len(pos) + 1)
+    best, drop, at = -np.inf, 0.0, None
+    for i in range(len(pos) - 4):
+        mean = sum(pos[i:i + 5]) / 5
+        best = max(best, mean)
+        if best - mean > drop:
+            drop, at = best - mean, steps[i + 4]
+    got = fall_back(steps, pos)
+    assert 8.0 < drop < 11.0  # the planted retreat of 10, smoothed
+    assert got["drop"] == pytest.approx(drop) and got["at"] == at
+    assert got["end"] == pytest.approx(np.mean(pos[-5:]))
+    assert fall_back(steps, np.arange(80.0))["drop"] == 0.0  # moving forward only
+    assert np.isnan(fall_back(steps[:4], pos[:4])["drop"])
 
 
 def test_probe_cell_balanced_negatives():
