@@ -128,6 +128,8 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path):
                     f.write(b"garbage")
     with pytest.raises(checkpoint.CheckpointError, match=f"checkpoint '{path}' cannot be"):
         checkpoint.restore(d, target)
+    # the failed restore leaves orbax's shard reads unreferenced: freed here, their warning
+    # does not land in whichever test runs next
     gc.collect()
 
 

@@ -159,6 +159,8 @@ def test_corrupt_checkpoint_raises(runner, tmp_path):
     # a step that was never saved names itself and the steps there are
     with pytest.raises(checkpoint.CheckpointError, match=r"step 6 .*there are \[5\]"):
         checkpoint.restore(str(tmp_path), state, step=6)
+    # the failed restore leaves orbax's shard reads unreferenced: freed here, their warning
+    # does not land in whichever test runs next
     gc.collect()
 
 
