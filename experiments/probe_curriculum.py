@@ -23,8 +23,9 @@ space instead of uniformly over the main buffer (a pile-up of visits then no lon
 `--history 25000` prints only, per window of that many env steps, where the rounds' curriculum
 goals stood along the corridor, so that a curriculum that advances and falls back shows as
 such, with the proposals' own account where the run logged it (the matched states' p_CNML,
-the best candidate's, and the pool's nearest approach to the final goal) and the largest
-fall-back (`--until N`: over the first N env steps only); it reads the member's
+the best candidate's, and the pool's nearest approach to the final goal), the largest
+fall-back and the share of goals in the goal box's corner pockets (`--until N`: over the first
+N env steps only); it reads the member's
 metrics.jsonl and config.json alone (no checkpoint needed, so it also works on a running
 sweep).
 `--rewards` prints instead where SAC's positive rewards come from: on main-buffer rows drawn as
@@ -39,6 +40,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import itertools
 import os
 from collections.abc import Callable
 
@@ -284,6 +286,23 @@ def fall_back(steps: np.ndarray, position: np.ndarray,
     return {"drop": float(drop[i]), "at": float(steps[rounds - 1 + i]), "end": float(mean[-1])}
 
 
+CORNER_MARGIN = 1.5  # how near a corner of the goal box a goal counts as in its pocket
+
+
+def corner_shares(goals: np.ndarray, low: np.ndarray, high: np.ndarray,
+                  margin: float = CORNER_MARGIN) -> dict[tuple[float, ...], float]:
+    """Per corner of the box [low, high] (keyed by its coordinates, every combination of low
+    and high), the share of goals [N, G] within `margin` of it in every coordinate: a maze's
+    outer corner pockets (nan for no goals)."""
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    out = {}
+    for corner in itertools.product(*zip(low, high)):
+        c = np.asarray(corner)
+        near = np.all(np.abs(goals - c) <= margin, axis=1) if len(goals) else np.zeros(0)
+        out[tuple(float(x) for x in c)] = float(np.mean(near)) if len(goals) else float("nan")
+    return out
+
+
 def print_history(run_dir: str, member: int, window: int, until: int | None = None) -> None:
     """The curriculum goals' path positions per `window` env steps, from the member's log and
     config alone, and its largest fall-back (`fall_back`); only the rounds up to `until` env
@@ -296,7 +315,8 @@ def print_history(run_dir: str, member: int, window: int, until: int | None = No
         config = checkpoint.load_config(member_dir)
     except checkpoint.CheckpointError as e:
         raise SystemExit(str(e)) from e
-    line = maze_corridor(make_env(config), config.env, "--history")
+    env = make_env(config)
+    line = maze_corridor(env, config.env, "--history")
     records = [r for r in load_records(member_dir)
                if until is None or int(r["env_steps"]) <= until]
     rows = goal_history(line, records, window)
@@ -320,6 +340,11 @@ def print_history(run_dir: str, member: int, window: int, until: int | None = No
     print(f"largest fall-back (drop of the {FALL_BACK_ROUNDS}-round mean of the rounds' median "
           f"goal below its running maximum): {fb['drop']:.1f} at {fb['at']:,.0f} env steps; "
           f"the last {FALL_BACK_ROUNDS} rounds' mean: {fb['end']:.1f}")
+    goals = np.concatenate([np.asarray(r["goals"]) for r in rounds]) if rounds else np.zeros((0, 2))
+    shares = corner_shares(goals, np.asarray(env.goal_low), np.asarray(env.goal_high))
+    print(f"of the {len(goals):,} goals, within {CORNER_MARGIN} of each corner of the goal box "
+          "(the maze's outer corner pockets): " + ", ".join(
+              f"({', '.join(f'{x:g}' for x in c)}) {v:.0%}" for c, v in shares.items()))
 
 
 def restore_member(run_dir: str, member: int,

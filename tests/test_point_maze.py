@@ -731,6 +731,8 @@ def test_probe_history_from_the_log_alone(tmp_path, capsys):
     median = np.median([arc[2], arc[3]])
     assert f"| 0–1,000 | 2 | {median:.1f} | {arc[3]:.1f} | {arc[3]:.1f} | 0.5 |" in out
     assert "largest fall-back" in out and ": nan at nan env steps" in out  # 2 rounds < 5
+    # the waypoints lie on the corridor's centre line, 2 from the box's edges
+    assert "of the 4 goals, within 1.5 of each corner" in out and out.count(" 0%") == 4
     print_history(str(tmp_path), 0, 1000, until=100)  # the first round only
     out = capsys.readouterr().out
     assert f"| 0–1,000 | 1 | {arc[2]:.1f} | {arc[2]:.1f} | {arc[2]:.1f} | nan |" in out
@@ -759,6 +761,19 @@ def test_probe_fall_back_against_a_loop():
     assert got["end"] == pytest.approx(np.mean(pos[-5:]))
     assert fall_back(steps, np.arange(80.0))["drop"] == 0.0  # moving forward only
     assert np.isnan(fall_back(steps[:4], pos[:4])["drop"])
+
+
+def test_probe_corner_shares_by_hand():
+    """The goals in each corner pocket of the goal box, counted by hand on [−2, 10]²."""
+    from experiments.probe_curriculum import corner_shares
+
+    goals = np.array([[9.6, -1.9], [8.6, 8.6], [8.4, 9.9], [-1.0, -0.4], [4.0, 4.0],
+                      [-2.0, 10.0], [10.0, 10.0], [-0.6, -2.0]])
+    # (8.4, 9.9): x 1.6 from 10; (−1, −0.4): y 1.6 from −2; the middle: near none
+    got = corner_shares(goals, np.array([-2.0, -2.0]), np.array([10.0, 10.0]))
+    assert got == {(-2.0, -2.0): 1 / 8, (-2.0, 10.0): 1 / 8, (10.0, -2.0): 1 / 8,
+                   (10.0, 10.0): 2 / 8}
+    assert all(np.isnan(v) for v in corner_shares(goals[:0], np.zeros(2), np.ones(2)).values())
 
 
 def test_probe_cell_balanced_negatives():
