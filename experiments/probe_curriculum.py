@@ -294,12 +294,10 @@ def corner_shares(goals: np.ndarray, low: np.ndarray, high: np.ndarray,
     """Per corner of the box [low, high] (keyed by its coordinates, every combination of low
     and high), the share of goals [N, G] within `margin` of it in every coordinate: a maze's
     outer corner pockets (nan for no goals)."""
-    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     out = {}
-    for corner in itertools.product(*zip(low, high)):
-        c = np.asarray(corner)
-        near = np.all(np.abs(goals - c) <= margin, axis=1) if len(goals) else np.zeros(0)
-        out[tuple(float(x) for x in c)] = float(np.mean(near)) if len(goals) else float("nan")
+    for corner in itertools.product(*zip(np.asarray(low), np.asarray(high), strict=True)):
+        near = np.all(np.abs(goals - np.asarray(corner)) <= margin, axis=1)
+        out[tuple(float(x) for x in corner)] = float(np.mean(near)) if len(goals) else float("nan")
     return out
 
 
