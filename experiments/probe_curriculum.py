@@ -27,7 +27,8 @@ the best candidate's, and the pool's nearest approach to the final goal), the la
 fall-back and the share of goals in the goal box's corner pockets (`--until N`: over the first
 N env steps only); it reads the member's
 metrics.jsonl and config.json alone (no checkpoint needed, so it also works on a running
-sweep).
+sweep), or the <member>.history.jsonl and config.json of a folder that `experiments.report`
+wrote (RUN_DIR such a folder, e.g. docs/results/AntUMaze/…).
 `--rewards` prints instead where SAC's positive rewards come from: on main-buffer rows drawn as
 SAC draws them (HER-relabelled), per goal position along the corridor, f_φ on (s′, g) and on
 (g, g), the positive fraction and how many of those goals lie inside B_f's own goal range, and
@@ -50,7 +51,7 @@ import numpy as np
 
 import envs_mjx
 from envs_mjx.maze_layout import MazeLayout
-from experiments.records import load_records
+from experiments.records import CURRICULUM_DIAGNOSTICS, HISTORY_SUFFIX, load_jsonl, load_records
 from experiments.report import member_dirs
 from experiments.sweep import init_members
 from outpace_jax import checkpoint, cnml, curriculum, potential, replay
@@ -231,18 +232,12 @@ def print_rewards(program: Program, st: TrainState, key: jax.Array, n: int = 200
               f"transitions; f(s′, g) − f(g, g) {q((src['f_next'] - src['f_goal'])[pos], '.2f')}")
 
 
-# The proposal diagnostics `goal_history` summarises per window (median over its rounds).
-DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/goal_v",
-               "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
-               "curriculum/candidate_v_anchored_max", "curriculum/pool_to_final_min")
-
-
 def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dict]:
     """Per window of `window` env steps of a member's log records (those with `goals` [K, 2]
     and those with `eval/success_rate`): the rounds' count, the median and the max over the
     window of each round's median goal path position on `line`, the farthest goal and the best
     eval success (nan where the window has no evaluation); and the median over the window's
-    proposals of each of `DIAGNOSTICS` (keyed by its name after the slash; nan where none
+    proposals of each of `CURRICULUM_DIAGNOSTICS` (keyed by its name after the slash; nan where none
     logged it)."""
     bins: dict[int, list[np.ndarray]] = {}
     best: dict[int, float] = {}
@@ -253,7 +248,7 @@ def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dic
             bins.setdefault(w, []).append(path_position(line, np.asarray(rec["goals"])))
         if "eval/success_rate" in rec:
             best[w] = max(best.get(w, 0.0), float(rec["eval/success_rate"]))
-        for k in DIAGNOSTICS:
+        for k in CURRICULUM_DIAGNOSTICS:
             if k in rec:
                 diag.setdefault((w, k), []).append(float(rec[k]))
     rows = []
@@ -264,7 +259,7 @@ def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dic
                      "median": float(np.median(med)), "max": float(med.max()),
                      "farthest": float(pos.max()), "eval": best.get(w, float("nan")),
                      **{k.split("/")[1]: float(np.median(diag[w, k])) if (w, k) in diag
-                        else float("nan") for k in DIAGNOSTICS}})
+                        else float("nan") for k in CURRICULUM_DIAGNOSTICS}})
     return rows
 
 
@@ -301,25 +296,36 @@ def corner_shares(goals: np.ndarray, low: np.ndarray, high: np.ndarray,
     return out
 
 
-def print_history(run_dir: str, member: int, window: int, until: int | None = None) -> None:
-    """The curriculum goals' path positions per `window` env steps, from the member's log and
-    config alone, and its largest fall-back (`fall_back`); only the rounds up to `until` env
-    steps where given (to set runs of different lengths side by side)."""
-    logs = member_dirs(run_dir)
-    if not 0 <= member < len(logs):
-        raise SystemExit(f"--member {member}: {run_dir!r} holds {len(logs)} member logs")
-    member_dir = os.path.join(run_dir, logs[member])
+def history_source(run_dir: str, member: int) -> tuple[TrainConfig, list[dict]]:
+    """The config and the log records of member `member` of a sweep directory (its members'
+    metrics.jsonl and config.json), or of a folder that `experiments.report` wrote (its
+    <member>.history.jsonl files and config.json)."""
+    logs = member_dirs(run_dir)  # a sweep: one directory per member
+    names = logs or sorted(f for f in os.listdir(run_dir) if f.endswith(HISTORY_SUFFIX))
+    if not 0 <= member < len(names):
+        raise SystemExit(f"--member {member}: {run_dir!r} holds {len(names)} member logs")
+    config_dir = os.path.join(run_dir, names[member]) if logs else run_dir
     try:  # a sweep member's config.json is a run's config (its setting is in hparams.json)
-        config = checkpoint.load_config(member_dir)
+        config = checkpoint.load_config(config_dir)
     except checkpoint.CheckpointError as e:
         raise SystemExit(str(e)) from e
+    if logs:
+        return config, load_records(config_dir)
+    return config, load_jsonl(os.path.join(run_dir, names[member]))
+
+
+def print_history(run_dir: str, member: int, window: int, until: int | None = None) -> None:
+    """The curriculum goals' path positions per `window` env steps, from the member's log and
+    config alone (`history_source`), its largest fall-back (`fall_back`) and the goals' share
+    per corner pocket (`corner_shares`); only the rounds up to `until` env steps where given
+    (to set runs of different lengths side by side)."""
+    config, records = history_source(run_dir, member)
     env = make_env(config)
     line = maze_corridor(env, config.env, "--history")
-    records = [r for r in load_records(member_dir)
-               if until is None or int(r["env_steps"]) <= until]
+    records = [r for r in records if until is None or int(r["env_steps"]) <= until]
     rows = goal_history(line, records, window)
     total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
-    names = [k.split("/")[1] for k in DIAGNOSTICS]
+    names = [k.split("/")[1] for k in CURRICULUM_DIAGNOSTICS]
     extra = [n for n in names if any(np.isfinite(r[n]) for r in rows)]  # logged by the run
     print(f"curriculum goals' path positions (of {total:.0f}) per window: the rounds' median "
           "goal (its median and max over the window), the farthest goal, best eval success"

@@ -1,5 +1,6 @@
 """Reading a run's metric log (`metrics.jsonl`): its records, its evaluations and the goals it
-logged. No plotting here, so that a sweep's summaries need no matplotlib."""
+logged, and the slim curriculum history that `experiments.report` commits beside the CSVs. No
+plotting here, so that a sweep's summaries need no matplotlib."""
 
 from __future__ import annotations
 
@@ -10,8 +11,7 @@ import numpy as np
 
 
 def load_records(run_dir: str) -> list[dict]:
-    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    return load_jsonl(os.path.join(run_dir, "metrics.jsonl"))
 
 
 def evaluation_steps(rec: dict) -> int:
@@ -39,3 +39,31 @@ def evaluations(records: list[dict]) -> list[tuple[int, dict]]:
 def logged_goals(records: list[dict]) -> list[tuple[int, np.ndarray]]:
     """(env steps, training goals [K, G]) of every round that logged its goals."""
     return [(r["env_steps"], np.asarray(r["goals"])) for r in records if "goals" in r]
+
+
+# What OUTPACE's proposals log about what they chose from (`curriculum/*`, see the report's CSV).
+CURRICULUM_DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/goal_v",
+                          "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
+                          "curriculum/candidate_v_anchored_max",
+                          "curriculum/pool_to_final_min")
+HISTORY_KEYS = ("goals", "eval/success_rate", *CURRICULUM_DIAGNOSTICS)
+HISTORY_SUFFIX = ".history.jsonl"
+
+
+def history_records(records: list[dict], decimals: int = 3) -> list[dict]:
+    """Of `load_records`' records, those holding any of `HISTORY_KEYS`, with env_steps and those
+    keys only (goals rounded to `decimals`): each round's goals, evaluations and proposal
+    diagnostics in ≈ 100 KB per 150 rounds of 20 goals, where metrics.jsonl takes ≈ 400 KB."""
+    out = []
+    for rec in records:
+        kept = {k: rec[k] for k in HISTORY_KEYS if k in rec}
+        if kept:
+            if "goals" in kept:
+                kept["goals"] = np.round(np.asarray(kept["goals"], np.float64), decimals).tolist()
+            out.append({"env_steps": rec["env_steps"], **kept})
+    return out
+
+
+def load_jsonl(path: str) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]

@@ -15,7 +15,11 @@ OUT_DIR:
 - critics.png: each seed's Q mean against the top of the band of returns (where a critic
   diverges; summary.md gives the first evaluation above it, `band_exit`);
 - curriculum.png: each seed's training goals on the maze map / the table, coloured by env steps
-  (paper Fig. 3), from the goals the sweep logs every round and the env's map.
+  (paper Fig. 3), from the goals the sweep logs every round and the env's map;
+- <member>.history.jsonl (each round's goals, the evaluations and the proposals' diagnostics:
+  `records.history_records`) and config.json (the run's config), from which
+  `experiments.probe_curriculum OUT_DIR --history N` reads the curriculum's course as it does
+  from the sweep's own logs.
 """
 
 from __future__ import annotations
@@ -29,7 +33,13 @@ import warnings
 import numpy as np
 
 from experiments.plot import curriculum_panels, env_map, plt  # plt: on the Agg backend
-from experiments.records import evaluations, load_records, logged_goals
+from experiments.records import (
+    HISTORY_SUFFIX,
+    evaluations,
+    history_records,
+    load_records,
+    logged_goals,
+)
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
            "train/goal_to_final", "train/goal_to_final_min", "train/touched_final",
@@ -166,6 +176,9 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
         records = load_records(os.path.join(sweep_dir, m))
         timing = timing or round_time(records)
         goals[m] = logged_goals(records)
+        with open(os.path.join(out, m + HISTORY_SUFFIX), "w") as f:
+            f.writelines(json.dumps(r, separators=(",", ":")) + "\n"
+                         for r in history_records(records))
         rows = member_rows(records)
         if not rows:
             continue
@@ -203,6 +216,8 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
     _plot_critics(curves, os.path.join(out, "critics.png"), label)
     with open(os.path.join(sweep_dir, members[0], "config.json")) as f:
         config = json.load(f)
+    with open(os.path.join(out, "config.json"), "w") as f:  # the env, for the history's maze
+        json.dump(config, f, indent=1)
     # The goals are logged once per round: thin them to ≈ 300 rounds per panel.
     curriculum_panels(goals, env_map(config["env"], tuple(config.get("env_options", ()))),
                       os.path.join(out, "curriculum.png"), label,

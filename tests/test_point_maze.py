@@ -740,6 +740,46 @@ def test_probe_history_from_the_log_alone(tmp_path, capsys):
         print_history(str(tmp_path), 1, 1000)
 
 
+def test_probe_history_from_a_report_folder(tmp_path, capsys):
+    """A folder that `experiments.report` wrote holds each member's curriculum history: the
+    probe prints from it what it prints from the sweep's own logs, and the history keeps the
+    goals, evaluations and proposal diagnostics only (goals rounded to 3 decimals)."""
+    import dataclasses
+    import json
+
+    from experiments import report
+    from experiments.probe_curriculum import print_history
+    from outpace_jax.config import TrainConfig
+
+    wps = np.asarray([(0, 0)] + _WAYPOINTS["PointUMaze"], np.float64)
+    sweep = tmp_path / "sweep"
+    config = json.dumps(dataclasses.asdict(TrainConfig(env="PointUMaze")))
+    for m, order in (("000_default_s0", [1, 2, 3, 2, 3, 3]),
+                     ("001_default_s1", [1, 1, 2, 3, 3, 2])):
+        (sweep / m).mkdir(parents=True)
+        (sweep / m / "config.json").write_text(config)
+        recs = []
+        for i, w in enumerate(order):
+            step = 1000 * (i + 1)
+            recs.append({"env_steps": step, "wall_s": float(i), "f/stat_max": -1.0,
+                         "goals": (wps[[w, w]] + 1e-4).tolist(), "curriculum/goal_p": 0.1 * i})
+            recs.append({"env_steps": step, "wall_s": i + 0.5, "eval/success_rate": 0.1 * i})
+        (sweep / m / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    out = tmp_path / "report"
+    report.write(str(sweep), str(out), "t")
+    hist = [json.loads(line) for line in (out / "000_default_s0.history.jsonl").open()]
+    assert len(hist) == 12 and {k for r in hist for k in r} == {
+        "env_steps", "goals", "curriculum/goal_p", "eval/success_rate"}
+    assert hist[0]["goals"] == wps[[1, 1]].tolist()  # 1e-4 rounded away
+    for member in (0, 1):
+        print_history(str(sweep), member, 2000)
+        from_logs = capsys.readouterr().out
+        print_history(str(out), member, 2000)
+        assert capsys.readouterr().out == from_logs and "| 0–2,000 | 1 |" in from_logs
+    with pytest.raises(SystemExit, match="holds 2 member logs"):
+        print_history(str(out), 2, 2000)
+
+
 def test_probe_fall_back_against_a_loop():
     """The largest fall-back: a plain loop over the windows of 5 rounds' means, each against
     the best mean before it, on a random walk with a planted retreat."""
