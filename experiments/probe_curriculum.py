@@ -171,9 +171,9 @@ def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray
     p_line = np.asarray(program.p_cnml(st, pts, key))
     # the temporal distance from the start: the official cost's −f(ag₀ = start, s), unscaled,
     # and the paper's, anchored at f(s, s) (TrainConfig.cost_form)
-    start, scaled = program.scale_goal(jnp.broadcast_to(pts[0], pts.shape)), program.scale_goal(pts)
-    v_line = -np.asarray(potential.value(st.potential, start, scaled))
-    v_anchored = v_line + np.asarray(potential.value(st.potential, scaled, scaled))
+    v_line, v_anchored = (np.asarray(v) for v in potential.temporal_distance(
+        st.potential, program.scale_goal(jnp.broadcast_to(pts[0], pts.shape)),
+        program.scale_goal(pts)))
     print("on the centre line (position: p, −f(start, s), −f(start, s) + f(s, s)): "
           + " ".join(f"{a:.0f}: {q:.2f}, {v:.2f}, {w:.2f}"
                      for a, q, v, w in zip(s, p_line, v_line, v_anchored, strict=True)))
@@ -344,7 +344,8 @@ def print_history(run_dir: str, member: int, window: int, until: int | None = No
     print(f"largest fall-back (drop of the {FALL_BACK_ROUNDS}-round mean of the rounds' median "
           f"goal below its running maximum): {fb['drop']:.1f} at {fb['at']:,.0f} env steps; "
           f"the last {FALL_BACK_ROUNDS} rounds' mean: {fb['end']:.1f}")
-    goals = np.concatenate([np.asarray(r["goals"]) for r in rounds]) if rounds else np.zeros((0, 2))
+    goals = (np.concatenate([np.asarray(r["goals"]) for r in rounds]) if rounds
+             else np.zeros((0, len(env.goal_low))))
     shares = corner_shares(goals, np.asarray(env.goal_low), np.asarray(env.goal_high))
     print(f"of the {len(goals):,} goals, within {CORNER_MARGIN} of each corner of the goal box "
           "(the maze's outer corner pockets): " + ", ".join(

@@ -56,6 +56,7 @@ __all__ = [
     "Batch",
     "init",
     "value",
+    "temporal_distance",
     "members",
     "loss",
     "train_step",
@@ -193,6 +194,15 @@ def members(state: PotentialState, ag: jax.Array, goal: jax.Array) -> jax.Array:
 def value(state: PotentialState, ag: jax.Array, goal: jax.Array) -> jax.Array:
     """Ensemble-mean potential f(ag, goal): ag [..., G], goal [..., G] -> [...]."""
     return jnp.mean(members(state, ag, goal), axis=0)
+
+
+def temporal_distance(state: PotentialState, s0: jax.Array,
+                      s: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The temporal distance from s0 to s [..., G] (inputs as f_φ takes them) -> two [...]:
+    −f(s0, s) as the reference's cost takes it, and −f(s0, s) + f(s, s), anchored at each
+    state's own offset as the paper's Eq. 11 takes it (REFERENCE §2)."""
+    raw = -value(state, s0, s)
+    return raw, raw + value(state, s, s)
 
 
 def _target_states(state: PotentialState, batch: Batch, rng: jax.Array) -> jax.Array:

@@ -45,9 +45,8 @@ class Outpace(Curriculum):
         def v_of(s0: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array]:
             """The temporal distance s0 → s: as the cost form takes it, and anchored at
             f(s, s) (the paper's; see TrainConfig.cost_form)."""
-            s = program.scale_goal(s)
-            raw = -potential.value(state.potential, program.scale_goal(s0), s)
-            anchored = raw + potential.value(state.potential, s, s)
+            raw, anchored = potential.temporal_distance(state.potential, program.scale_goal(s0),
+                                                        program.scale_goal(s))
             return (raw if cfg.cost_form == "official" else anchored), anchored
 
         v_goals = None
