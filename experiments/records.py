@@ -42,7 +42,8 @@ def logged_goals(records: list[dict]) -> list[tuple[int, np.ndarray]]:
 
 
 # What OUTPACE's proposals log about what they chose from (`curriculum/*`, see the report's CSV).
-CURRICULUM_DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/goal_v",
+CURRICULUM_DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max",
+                          "curriculum/candidate_p_min", "curriculum/goal_v",
                           "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
                           "curriculum/candidate_v_anchored_max",
                           "curriculum/pool_to_final_min")

@@ -224,6 +224,7 @@ def test_outpace_diagnostics_describe_the_matched_states(base_states, form):
     np.testing.assert_allclose(m["curriculum/goal_v_anchored"], anchored[pk, sk].mean(),
                                rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(m["curriculum/candidate_p_max"], p[valid].max(), rtol=1e-5)
+    np.testing.assert_allclose(m["curriculum/candidate_p_min"], p[valid].min(), rtol=1e-5)
     np.testing.assert_allclose(m["curriculum/candidate_v_max"], v[valid].max(), rtol=1e-5)
     np.testing.assert_allclose(m["curriculum/candidate_v_anchored_max"], anchored[valid].max(),
                                rtol=1e-5)
@@ -234,7 +235,8 @@ def test_outpace_diagnostics_describe_the_matched_states(base_states, form):
     np.testing.assert_array_equal(kept.goals, np.asarray(state.goals))
     assert {k: float(v) for k, v in m0.items() if k != "curriculum/cost"} == dict.fromkeys(
         ["curriculum/pool_size", "curriculum/pool_to_final_min", "curriculum/goal_p",
-         "curriculum/candidate_p_max", "curriculum/goal_v", "curriculum/candidate_v_max",
+         "curriculum/candidate_p_max", "curriculum/candidate_p_min", "curriculum/goal_v",
+         "curriculum/candidate_v_max",
          "curriculum/goal_v_anchored", "curriculum/candidate_v_anchored_max"], 0.0)
 
 

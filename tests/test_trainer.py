@@ -418,3 +418,50 @@ def test_precompile_compiles_each_piece_of_the_rounds_once_up_front():
         assert m.keys() == m2.keys()
         for k in m:
             np.testing.assert_array_equal(m[k], m2[k], err_msg=k)
+
+
+def test_probe_path_table(runner, capsys):
+    """The `--path` probe's printout, read back: each corridor bin counts the candidates and
+    main-buffer achieved goals whose path position lies in it (a loop over the points here),
+    with the candidates' mean and max p; the centre line is sampled every half cell from 0 to
+    the corridor's length, the anchored v is 0 at the start (−f(s₀, s₀) + f(s₀, s₀)); the goals'
+    positions are the state's goals'."""
+    from experiments.probe_curriculum import PATH_BIN, maze_corridor, path_position, print_path
+
+    prog = runner.program
+    state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
+    state, _ = run_rounds(runner, state, [0, 1])
+    st = state
+    cand = np.asarray(curriculum.candidate_states(st.pool, prog.candidate_stride))
+    cand = cand[np.asarray(st.pool.valid)].reshape(-1, cand.shape[-1])
+    assert len(cand) > 0
+    key = jax.random.PRNGKey(5)
+    p = np.asarray(prog.p_cnml(st, jax.numpy.asarray(cand), key))
+    capsys.readouterr()
+    print_path(prog, st, cand, p, key, {})
+    out = capsys.readouterr().out.splitlines()
+    line = maze_corridor(prog.env, prog.config.env, "--path")
+    total = sum(np.linalg.norm(b - a) for a, b in zip(line[:-1], line[1:], strict=True))
+    assert out[0] == f"path from the start to the final goal: {total:.0f} units"
+    rows = [r.strip("|").split("|") for r in out if r.startswith("| ") and "–" in r]
+    at = path_position(line, cand)
+    buf = path_position(line, np.asarray(st.main.ag)[:int(st.main.size)])
+    seen_cand = seen_buf = 0
+    for row in rows:
+        lo = float(row[0].split("–")[0])
+        in_bin = [i for i, x in enumerate(at) if lo <= x < lo + PATH_BIN]
+        n_buf = sum(1 for x in buf if lo <= x < lo + PATH_BIN)
+        assert int(row[1]) == len(in_bin) and int(row[4]) == n_buf, (row, len(in_bin), n_buf)
+        if in_bin:
+            assert float(row[2]) == pytest.approx(np.mean(p[in_bin]), abs=5e-4)
+            assert float(row[3]) == pytest.approx(np.max(p[in_bin]), abs=5e-4)
+        seen_cand, seen_buf = seen_cand + len(in_bin), seen_buf + n_buf
+    assert (seen_cand, seen_buf) == (len(cand), len(buf))  # no bin with points left out
+    centre = next(r for r in out if r.startswith("on the centre line"))
+    tokens = centre.split("): ", 1)[1].split(" ")  # "a:", "p,", "v,", "anchored v" per sample
+    assert [float(a.rstrip(":")) for a in tokens[0::4]] == [
+        float(f"{a:.0f}") for a in np.arange(0.0, total + 1e-9, PATH_BIN / 2)]
+    assert float(tokens[3]) == 0.0, centre[:120]
+    goals = next(r for r in out if r.startswith("goals' path positions, state:"))
+    want = " ".join(f"{a:.1f}" for a in np.sort(path_position(line, np.asarray(st.goals))))
+    assert goals.split(": ", 1)[1] == want

@@ -98,6 +98,9 @@ def _diagnostics(program: Program, states: jax.Array, valid: jax.Array, p: jax.A
             "curriculum/pool_to_final_min": over_valid(to_final, jnp.min, jnp.inf),
             "curriculum/goal_p": matched(p),
             "curriculum/candidate_p_max": over_valid(p, jnp.max, -jnp.inf),
+            # with the max, whether p ranks the pool at all: meta-NML can give every
+            # candidate ≈ 0.5, leaving the choice to the v term
+            "curriculum/candidate_p_min": over_valid(p, jnp.min, jnp.inf),
             "curriculum/goal_v": matched(v),
             "curriculum/candidate_v_max": over_valid(v, jnp.max, -jnp.inf),
             "curriculum/goal_v_anchored": matched(v_anchored),
