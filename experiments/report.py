@@ -48,8 +48,7 @@ COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/
            "sac/pos_post", "sac/pos_relabelled", "sac/alpha", "sac/entropy", "f/stat_max",
            "f/stat_std", "f/wasserstein", "curriculum/pool_size", "curriculum/pool_to_final_min",
            "curriculum/goal_p", "curriculum/candidate_p_max", "curriculum/candidate_p_min",
-           "curriculum/goal_v",
-           "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
+           "curriculum/goal_v", "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
            "curriculum/candidate_v_anchored_max")
 
 # The two panels of every curve figure: column, axis label.

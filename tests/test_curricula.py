@@ -236,8 +236,8 @@ def test_outpace_diagnostics_describe_the_matched_states(base_states, form):
     assert {k: float(v) for k, v in m0.items() if k != "curriculum/cost"} == dict.fromkeys(
         ["curriculum/pool_size", "curriculum/pool_to_final_min", "curriculum/goal_p",
          "curriculum/candidate_p_max", "curriculum/candidate_p_min", "curriculum/goal_v",
-         "curriculum/candidate_v_max",
-         "curriculum/goal_v_anchored", "curriculum/candidate_v_anchored_max"], 0.0)
+         "curriculum/candidate_v_max", "curriculum/goal_v_anchored",
+         "curriculum/candidate_v_anchored_max"], 0.0)
 
 
 # ---- none ------------------------------------------------------------------------------------

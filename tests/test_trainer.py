@@ -430,8 +430,7 @@ def test_probe_path_table(runner, capsys):
 
     prog = runner.program
     state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
-    state, _ = run_rounds(runner, state, [0, 1])
-    st = state
+    st, _ = run_rounds(runner, state, [0, 1])
     cand = np.asarray(curriculum.candidate_states(st.pool, prog.candidate_stride))
     cand = cand[np.asarray(st.pool.valid)].reshape(-1, cand.shape[-1])
     assert len(cand) > 0
