@@ -190,7 +190,8 @@ class Program:
             activation=config.f_activation, reward_form=config.reward_form)
         self.cnml_config = cnml.CNMLConfig(
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
-            second_order=config.cnml_second_order, n_outer=config.cnml_outer_points)
+            second_order=config.cnml_second_order, n_outer=config.cnml_outer_points,
+            precision=None if config.cnml_precision == "default" else config.cnml_precision)
         self.candidate_stride = config.candidate_stride
         if config.interleave_updates:  # a clear error now rather than at the first round
             interleave_chunk(sac_updates_per_round(config), self.T, self.sac_config.period)

@@ -464,3 +464,26 @@ def test_probe_path_table(runner, capsys):
     goals = next(r for r in out if r.startswith("goals' path positions, state:"))
     want = " ".join(f"{a:.1f}" for a in np.sort(path_position(line, np.asarray(st.goals))))
     assert goals.split(": ", 1)[1] == want
+
+
+@pytest.mark.parametrize("precision,want", [("default", "DEFAULT"), ("highest", "HIGHEST")])
+def test_cnml_precision_reaches_meta_nml_matmuls(precision, want):
+    """`cnml_precision` sets the precision of every matmul of meta-NML's prediction and of its
+    meta-training epoch (read off the lowered programs), and of nothing else: the collect,
+    where the policy's matmuls keep the backend's default and the post-success exploration
+    asks meta-NML, holds both."""
+    import re
+
+    prog = Program(dataclasses.replace(TINY, cnml_precision=precision))
+    st = prog.init(jax.random.PRNGKey(0), prog.default_hparams())
+
+    def precisions(fn, *args):
+        text = jax.jit(fn).lower(*args).as_text()
+        dots = re.findall(r"stablehlo\.dot_general[^\n]*", text)
+        assert dots, "no matmul found"
+        return {m for d in dots for m in re.findall(r"precision = \[(\w+), \w+\]", d)}
+
+    q = jax.numpy.zeros((3, prog.G))
+    assert precisions(prog.p_cnml, st, q, jax.random.PRNGKey(1)) == {want}
+    assert precisions(prog.cnml_train, st) == {want}
+    assert precisions(lambda s: prog.collect(s, False), st) == {"DEFAULT", want}

@@ -33,7 +33,9 @@
 # every cached program but the policy's collect).
 # A main buffer of 1M transitions holds a whole run of up to 1M steps, so it changes nothing
 # against the preset's 3M but saves memory and checkpoint time. The meta-NML outer set is 255
-# points per class (the reference: 1,023), which makes each epoch about 4x cheaper.
+# points per class (the reference: 1,023), which makes each epoch about 2.4x cheaper; on the
+# Ant it changes the curricula (docs/RESULTS.md), so add +--cnml-outer-points+1023 to FLAGS
+# for the reference's.
 OUT="${OUT:-runs/gpu}"
 WORK="${WORK:-runs/maze_repro}"
 mkdir -p "$OUT" "$WORK"
