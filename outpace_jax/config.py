@@ -213,9 +213,11 @@ class TrainConfig:
     cnml_outer_points: int = 1023  # per class in the outer set (REFERENCE §2: 1023 + the query)
     cnml_second_order: bool = True  # meta-NML's outer gradient through its inner step
     # Matmul precision of meta-NML's training and prediction: "default", the backend's (one
-    # TF32 pass on recent NVIDIA GPUs, float32 on CPU), or "highest", true float32, as the
-    # reference's PyTorch computes (its matmuls do not use TF32 by default).
-    cnml_precision: Literal["default", "highest"] = "default"
+    # TF32 pass on recent NVIDIA GPUs, float32 on CPU); "highest", true float32, as the
+    # reference's PyTorch computes (its matmuls do not use TF32 by default); or
+    # "TF32_TF32_F32_X3" (GPU only), three TF32 passes, within 7.4e-6 of the PyTorch float32
+    # loop in the prediction benchmark at a fraction of "highest"'s cost (docs/RESULTS.md).
+    cnml_precision: Literal["default", "highest", "TF32_TF32_F32_X3"] = "default"
     # Per class in the finetune context of each p_CNML call (reference: a fresh set of
     # 1,024 G+ samples with replacement and 1,024 main-buffer achieved goals per call, from
     # which each query and label draws its 63 points without replacement).

@@ -188,6 +188,9 @@ class Program:
         self.f_config = potential.PotentialConfig(
             ensemble=config.f_ensemble, hidden=config.f_hidden,
             activation=config.f_activation, reward_form=config.reward_form)
+        if config.cnml_precision == "TF32_TF32_F32_X3" and jax.default_backend() == "cpu":
+            raise ValueError("cnml_precision='TF32_TF32_F32_X3' needs a GPU; the CPU's "
+                             "matmuls are float32 at 'default' and 'highest' alike")
         self.cnml_config = cnml.CNMLConfig(
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
             second_order=config.cnml_second_order, n_outer=config.cnml_outer_points,

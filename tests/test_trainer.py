@@ -487,3 +487,12 @@ def test_cnml_precision_reaches_meta_nml_matmuls(precision, want):
     assert precisions(prog.p_cnml, st, q, jax.random.PRNGKey(1)) == {want}
     assert precisions(prog.cnml_train, st) == {want}
     assert precisions(lambda s: prog.collect(s, False), st) == {"DEFAULT", want}
+
+
+def test_cnml_precision_tf32x3_refused_on_cpu():
+    """XLA's CPU matmuls have no TF32 algorithm: the trainer says so at construction, naming
+    the value, instead of failing inside the first lowering."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("a CPU-only refusal")
+    with pytest.raises(ValueError, match="TF32_TF32_F32_X3"):
+        Program(dataclasses.replace(TINY, cnml_precision="TF32_TF32_F32_X3"))
