@@ -147,6 +147,13 @@ def maze_corridor(env: envs_mjx.GoalEnv, name: str, option: str) -> np.ndarray:
     return corridor(layout, np.asarray(env.final_goal, np.float64))
 
 
+def valid_candidates(program: Program, st: TrainState) -> np.ndarray:
+    """The candidate states [N, G] of the pool's valid (moved) trajectories, as the curriculum
+    takes them (`curriculum.candidate_states`)."""
+    cand = np.asarray(curriculum.candidate_states(st.pool, program.candidate_stride))
+    return cand[np.asarray(st.pool.valid)].reshape(-1, cand.shape[-1])
+
+
 def print_path(program: Program, st: TrainState, cand: np.ndarray, p: np.ndarray,
                key: jax.Array, reproposed: dict[str, np.ndarray]) -> None:
     """The curriculum by position along the corridor to the final goal (see the module doc)."""
@@ -454,8 +461,7 @@ def main() -> None:
         st = retrain_cnml(program, st, args.cnml_epochs or max(int(st.cnml_epochs), 1))
     final = np.asarray(program.env.final_goal)
     dist = lambda x: np.linalg.norm(np.asarray(x) - final, axis=-1)  # noqa: E731
-    cand = np.asarray(curriculum.candidate_states(st.pool, program.candidate_stride))
-    cand = cand[np.asarray(st.pool.valid)].reshape(-1, cand.shape[-1])
+    cand = valid_candidates(program, st)
     if len(cand) == 0:
         raise SystemExit("the pool holds no trajectory that moved")
     key = jax.random.PRNGKey(args.seed)

@@ -426,13 +426,18 @@ def test_probe_path_table(runner, capsys):
     with the candidates' mean and max p; the centre line is sampled every half cell from 0 to
     the corridor's length, the anchored v is 0 at the start (−f(s₀, s₀) + f(s₀, s₀)); the goals'
     positions are the state's goals'."""
-    from experiments.probe_curriculum import PATH_BIN, maze_corridor, path_position, print_path
+    from experiments.probe_curriculum import (
+        PATH_BIN,
+        maze_corridor,
+        path_position,
+        print_path,
+        valid_candidates,
+    )
 
     prog = runner.program
     state = runner.init(jax.random.PRNGKey(0), prog.default_hparams())
     st, _ = run_rounds(runner, state, [0, 1])
-    cand = np.asarray(curriculum.candidate_states(st.pool, prog.candidate_stride))
-    cand = cand[np.asarray(st.pool.valid)].reshape(-1, cand.shape[-1])
+    cand = valid_candidates(prog, st)
     assert len(cand) > 0
     key = jax.random.PRNGKey(5)
     p = np.asarray(prog.p_cnml(st, jax.numpy.asarray(cand), key))
@@ -493,6 +498,6 @@ def test_cnml_precision_tf32x3_refused_on_cpu():
     """XLA's CPU matmuls have no TF32 algorithm: the trainer says so at construction, naming
     the value, instead of failing inside the first lowering."""
     if jax.default_backend() != "cpu":
-        pytest.skip("a CPU-only refusal")
+        pytest.skip("only the CPU backend lacks the TF32 algorithm")
     with pytest.raises(ValueError, match="TF32_TF32_F32_X3"):
         Program(dataclasses.replace(TINY, cnml_precision="TF32_TF32_F32_X3"))
