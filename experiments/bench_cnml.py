@@ -4,7 +4,7 @@ precision), one meta-train epoch, and a PyTorch baseline of the same math in the
     python experiments/bench_cnml.py                      # GPU: Q ∈ {2600, 10000, 100000}, H 2048
     python experiments/bench_cnml.py --quick              # CPU smoke run, tiny sizes
     python experiments/bench_cnml.py --csv build/bench_cnml.csv
-    # split so that each part stays well inside a 10-minute command:
+    # split into parts of a few minutes each:
     python experiments/bench_cnml.py --queries 2600 --no-train --csv build/bench_cnml_2600.csv
     python experiments/bench_cnml.py --queries 10000,100000 --no-train --no-torch
     python experiments/bench_cnml.py --no-predict --csv build/bench_cnml_train.csv

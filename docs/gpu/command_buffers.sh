@@ -1,6 +1,6 @@
 #!/bin/bash
 # Does capturing XLA's while loops in CUDA graphs shorten a training round? The same
-# `experiments.bench_trainer` call twice on one warm card, first with XLA's default command
+# `experiments.bench_trainer` call twice on one card, first with XLA's default command
 # buffers, then with while loops and conditionals added to them. The flag changes how kernels
 # are launched, not which kernels run. From the repository root:
 #   bash docs/gpu/command_buffers.sh                                   # PointUMaze, 1 and 16 members
