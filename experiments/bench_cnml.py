@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from experiments.benchutil import write_csv  # noqa: E402
 from outpace_jax import cnml  # noqa: E402
 
-PRECISIONS = ("highest", "TF32_TF32_F32_X3", "BF16_BF16_F32_X6", "default")
+PRECISIONS = ("highest", "TF32_TF32_F32_X3", "BF16_BF16_F32_X6", "default", "BF16_BF16_F32")
 
 
 def _time(fn, repeats: int) -> tuple[float, object]:
@@ -279,7 +279,7 @@ def main(argv=None):
         data = cnml.MetaNMLData(jnp.asarray(cx[:half]), jnp.asarray(cx[half:]))
         n_tasks = 2 * n_points
         # The trainer's precision (default) first: a time-limited run still reports it.
-        for prec in ("default", "TF32_TF32_F32_X3", "highest"):
+        for prec in ("default", "BF16_BF16_F32", "TF32_TF32_F32_X3", "highest"):
             if prec not in precisions:
                 continue
             for so in (True, False):

@@ -152,6 +152,15 @@ def _lift(v: np.ndarray, x: jax.Array) -> jax.Array:
     return jnp.reshape(v, (1,) * (x.ndim - 1) + (-1,))
 
 
+# Dot algorithms that XLA's CPU backend cannot run as named: refused at construction there.
+_GPU_ONLY_PRECISIONS = {
+    "TF32_TF32_F32_X3": "the CPU has no TF32 algorithm (its matmuls are float32 at 'default' "
+                        "and 'highest' alike)",
+    "BF16_BF16_F32": "the CPU computes it in float32, equal to 'highest', so the run would not "
+                     "be in bfloat16",
+}
+
+
 class Program:
     """Static structure of a run: env, network shapes, buffer sizes. Methods are pure."""
 
@@ -188,9 +197,9 @@ class Program:
         self.f_config = potential.PotentialConfig(
             ensemble=config.f_ensemble, hidden=config.f_hidden,
             activation=config.f_activation, reward_form=config.reward_form)
-        if config.cnml_precision == "TF32_TF32_F32_X3" and jax.default_backend() == "cpu":
-            raise ValueError("cnml_precision='TF32_TF32_F32_X3' needs a GPU; the CPU's "
-                             "matmuls are float32 at 'default' and 'highest' alike")
+        if config.cnml_precision in _GPU_ONLY_PRECISIONS and jax.default_backend() == "cpu":
+            raise ValueError(f"cnml_precision={config.cnml_precision!r} needs a GPU; "
+                             + _GPU_ONLY_PRECISIONS[config.cnml_precision])
         self.cnml_config = cnml.CNMLConfig(
             hidden=config.cnml_hidden, input_scale=self.c.cnml_input_scale,
             second_order=config.cnml_second_order, n_outer=config.cnml_outer_points,

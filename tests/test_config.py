@@ -15,7 +15,7 @@ from outpace_jax.config import TrainConfig
 EXPECTED_LITERALS = {
     "preset": ("paper", "official"),
     "sac_dtype": ("float32", "bfloat16"),
-    "cnml_precision": ("default", "highest", "TF32_TF32_F32_X3"),
+    "cnml_precision": ("default", "highest", "TF32_TF32_F32_X3", "BF16_BF16_F32"),
     "temperature_rule": ("sac", "clipped", None),
     "f_activation": ("relu", "tanh", None),
     "reward": ("potential", "sparse", None),

@@ -3,6 +3,7 @@ and a checkpoint/resume round trip that must continue bit-identically."""
 
 import dataclasses
 import gc
+from unittest import mock
 
 import jax
 import numpy as np
@@ -471,22 +472,32 @@ def test_probe_path_table(runner, capsys):
     assert goals.split(": ", 1)[1] == want
 
 
-@pytest.mark.parametrize("precision,want", [("default", "DEFAULT"), ("highest", "HIGHEST")])
+@pytest.mark.parametrize("precision,want", [("default", "DEFAULT"), ("highest", "HIGHEST"),
+                                            ("BF16_BF16_F32", "bf16 x1 -> f32")])
 def test_cnml_precision_reaches_meta_nml_matmuls(precision, want):
     """`cnml_precision` sets the precision of every matmul of meta-NML's prediction and of its
-    meta-training epoch (read off the lowered programs), and of nothing else: the collect,
-    where the policy's matmuls keep the backend's default and the post-success exploration
-    asks meta-NML, holds both."""
+    meta-training epoch (read off the lowered programs: the precision, or the dot algorithm
+    where one is named), and of nothing else: the collect, where the policy's matmuls keep the
+    backend's default and the post-success exploration asks meta-NML, holds both."""
     import re
 
-    prog = Program(dataclasses.replace(TINY, cnml_precision=precision))
+    # A GPU-only algorithm is refused on the CPU at construction, but it lowers there.
+    with mock.patch.object(jax, "default_backend", lambda: "gpu"):
+        prog = Program(dataclasses.replace(TINY, cnml_precision=precision))
     st = prog.init(jax.random.PRNGKey(0), prog.default_hparams())
+
+    def setting(dot: str) -> str:
+        algo = re.search(r"algorithm = <lhs_precision_type = (\w+), rhs_precision_type = \w+, "
+                         r"accumulation_type = (\w+), lhs_component_count = (\d+)", dot)
+        if algo:
+            return f"{algo[1]} x{algo[3]} -> {algo[2]}"
+        return re.search(r"precision = \[(\w+), \w+\]", dot)[1]
 
     def precisions(fn, *args):
         text = jax.jit(fn).lower(*args).as_text()
         dots = re.findall(r"stablehlo\.dot_general[^\n]*", text)
         assert dots, "no matmul found"
-        return {m for d in dots for m in re.findall(r"precision = \[(\w+), \w+\]", d)}
+        return {setting(d) for d in dots}
 
     q = jax.numpy.zeros((3, prog.G))
     assert precisions(prog.p_cnml, st, q, jax.random.PRNGKey(1)) == {want}
@@ -494,10 +505,16 @@ def test_cnml_precision_reaches_meta_nml_matmuls(precision, want):
     assert precisions(lambda s: prog.collect(s, False), st) == {"DEFAULT", want}
 
 
-def test_cnml_precision_tf32x3_refused_on_cpu():
-    """XLA's CPU matmuls have no TF32 algorithm: the trainer says so at construction, naming
-    the value, instead of failing inside the first lowering."""
+@pytest.mark.parametrize("precision", ["TF32_TF32_F32_X3", "BF16_BF16_F32"])
+def test_cnml_gpu_only_precisions_refused_on_cpu(precision):
+    """XLA's CPU has no TF32 algorithm (a lowering would fail) and computes the bfloat16 one
+    in float32 (a run would silently not be what it says): the trainer refuses both at
+    construction, naming the value."""
     if jax.default_backend() != "cpu":
-        pytest.skip("only the CPU backend lacks the TF32 algorithm")
-    with pytest.raises(ValueError, match="TF32_TF32_F32_X3"):
-        Program(dataclasses.replace(TINY, cnml_precision="TF32_TF32_F32_X3"))
+        pytest.skip("only the CPU backend lacks these algorithms")
+    if precision == "BF16_BF16_F32":  # the reason: equal to true float32 bit for bit
+        a = jax.random.normal(jax.random.PRNGKey(0), (64, 64))
+        dot = lambda p: np.asarray(jax.jit(lambda x: jax.numpy.dot(x, x, precision=p))(a))  # noqa: E731
+        np.testing.assert_array_equal(dot(precision), dot("highest"))
+    with pytest.raises(ValueError, match=precision):
+        Program(dataclasses.replace(TINY, cnml_precision=precision))
