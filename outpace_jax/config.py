@@ -135,6 +135,11 @@ def check_literals(obj: object) -> None:
             raise ValueError(f"{name}={value!r}; choose one of {allowed}")
 
 
+# Hidden-layer widths: tuples, one int per layer.
+WIDTH_FIELDS = ("sac_hidden", "f_hidden", "cnml_hidden", "vds_hidden",
+                "goalgan_generator_hidden", "goalgan_discriminator_hidden")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Everything that shapes the program. `None` means "the env's or preset's default"
@@ -379,6 +384,13 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
+        for name in WIDTH_FIELDS:  # e.g. `--set cnml_hidden=64` instead of (64, 64)
+            v = getattr(self, name)
+            if not (isinstance(v, tuple) and v
+                    and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1
+                            for w in v)):
+                raise ValueError(f"{name}={v!r} must be a non-empty tuple of positive int "
+                                 "widths, e.g. (64, 64)")
         for name in ("seed_steps", "bf_capacity", "post_capacity", "candidate_stride",
                      "cnml_first_step", "f_first_step"):
             v = getattr(self, name)
@@ -406,8 +418,6 @@ class TrainConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
         if not 0.0 < self.vds_tau <= 1.0:
             raise ValueError(f"vds_tau={self.vds_tau} must be in (0, 1]")
-        if len(self.vds_hidden) == 0 or any(h < 1 for h in self.vds_hidden):
-            raise ValueError(f"vds_hidden={self.vds_hidden} must be non-empty positive widths")
         if self.alpgmm_max_components < 2:  # the authors' smallest candidate has 2
             raise ValueError(f"alpgmm_max_components={self.alpgmm_max_components} must be >= 2")
         # a fit needs at least as many points as components, and its window lies in the ring
@@ -438,9 +448,6 @@ class TrainConfig:
                              "[0, 1]")
         if self.goalgan_noise_dim is not None and self.goalgan_noise_dim < 1:
             raise ValueError(f"goalgan_noise_dim={self.goalgan_noise_dim} must be >= 1 or None")
-        for name in ("goalgan_generator_hidden", "goalgan_discriminator_hidden"):
-            if any(w < 1 for w in getattr(self, name)):
-                raise ValueError(f"{name}={getattr(self, name)} must hold positive widths")
         # each goal takes goalgan_rollouts of the K slots, so K must hold at least one group
         if self.curriculum == "goalgan" and self.num_goals < self.goalgan_rollouts:
             raise ValueError(f"num_goals={self.num_goals} must be >= goalgan_rollouts="

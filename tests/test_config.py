@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import re
 from typing import Literal
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from outpace_jax import config as cfg
 from outpace_jax import sac
-from outpace_jax.config import TrainConfig
+from outpace_jax.config import WIDTH_FIELDS, TrainConfig
 
 # Written out by hand, so a type-hint reader that misses a field (or a `| None`) fails here.
 EXPECTED_LITERALS = {
@@ -135,3 +136,14 @@ def test_critic_target_bounds_must_be_an_interval(lo, hi):
     hp = cfg.default_hparams(TrainConfig(critic_target_min=-100.0, critic_target_max=0.0))
     assert (float(hp.critic_target_min), float(hp.critic_target_max)) == (-100.0, 0.0)
     assert math.isinf(float(cfg.default_hparams(TrainConfig()).critic_target_max))
+
+
+@pytest.mark.parametrize("field", WIDTH_FIELDS)
+@pytest.mark.parametrize("bad", [64, (), (64, 0), (64, 2.5), [64, 64], (True,)])
+def test_width_fields_refuse_anything_but_positive_int_tuples(field, bad):
+    """A width that is not a tuple of positive ints (`--set cnml_hidden=64`, a list, a zero or
+    a float width) is refused at construction with the field and the value named, instead of
+    failing later inside a network's init."""
+    with pytest.raises(ValueError, match=f"{field}={re.escape(repr(bad))} must be"):
+        TrainConfig(**{field: bad})
+    TrainConfig(**{field: (3, 4)})  # and a good one is taken
