@@ -13,8 +13,12 @@
 #    process (docs/gpu/maze_repro.sh with SEEDS=16 and DETACH), loops in CUDA graphs (the
 #    setting of every sweep in docs/RESULTS.md).
 # BENCH (default 280) caps each benchmark's seconds, END (default 585) the invocation, DETACH
-# (default 900) the sweep's whole run. Output under $OUT (default runs/gpu): card.txt,
-# bench_bf16.{log,csv}, bench_fp32.{log,csv}, the sweep's log and sw.tgz (maze_repro.sh).
+# (default 900) the sweep's whole run; PROFILE=1 traces each piece once more (`--profile`; its
+# table of where the device time goes is printed into the benchmark's log). Output under $OUT
+# (default runs/gpu): card.txt, bench_bf16.{log,csv}, bench_fp32.{log,csv}, the sweep's log and
+# sw.tgz (maze_repro.sh). The roofline of the benchmarked pieces needs no GPU:
+#   python -m experiments.roofline --seeds 1,16 --preset official --times bench_bf16.csv \
+#     --set sac_dtype=bfloat16 plus the --set options of SETTING below
 OUT="${OUT:-runs/gpu}"
 WORK="${WORK:-runs/throughput}"
 mkdir -p "$OUT" "$WORK"
@@ -28,7 +32,8 @@ nvidia-smi --query-gpu=name,memory.total --format=csv | tee "$OUT/card.txt"
 if [ ! -f "$WORK/BENCHED" ]; then
   for dtype in bfloat16 float32; do
     tag=${dtype/bfloat16/bf16}; tag=${tag/float32/fp32}
-    timeout "$BENCH" $B --set sac_dtype=$dtype --csv "$OUT/bench_$tag.csv" 2>&1 \
+    prof=""; [ -n "${PROFILE:-}" ] && prof="--profile $WORK/profile_$tag"
+    timeout "$BENCH" $B --set sac_dtype=$dtype --csv "$OUT/bench_$tag.csv" $prof 2>&1 \
       | grep -v "Failed to import" > "$OUT/bench_$tag.log"
     echo "== bench, SAC in $dtype"; grep "^seeds=" "$OUT/bench_$tag.log" \
       || echo "(no complete member count within $BENCH s)"
