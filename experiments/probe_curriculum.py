@@ -239,13 +239,25 @@ def print_rewards(program: Program, st: TrainState, key: jax.Array, n: int = 200
               f"transitions; f(s′, g) − f(g, g) {q((src['f_next'] - src['f_goal'])[pos], '.2f')}")
 
 
+# How near 0.5 the pool's best p counts as a tie: −log p then differs by ≤ 0.04 across the
+# tied states, and the reference's cost leaves the choice to its temporal-distance term.
+TIE_MARGIN = 0.02
+BEST_P = "curriculum/candidate_p_max"
+
+
+def tied(p_best: np.ndarray) -> np.ndarray:
+    """Whether each proposal's best candidate p [N] is within `TIE_MARGIN` of 0.5."""
+    return np.abs(np.asarray(p_best, np.float64) - 0.5) <= TIE_MARGIN
+
+
 def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dict]:
     """Per window of `window` env steps of a member's log records (those with `goals` [K, 2]
     and those with `eval/success_rate`): the rounds' count, the median and the max over the
     window of each round's median goal path position on `line`, the farthest goal and the best
-    eval success (nan where the window has no evaluation); and the median over the window's
-    proposals of each of `CURRICULUM_DIAGNOSTICS` (keyed by its name after the slash; nan where none
-    logged it)."""
+    eval success (nan where the window has no evaluation); the median over the window's
+    proposals of each of `CURRICULUM_DIAGNOSTICS` (keyed by its name after the slash), and
+    "tied", the share of them whose best candidate ties at p = 0.5 (`tied`); nan where none
+    logged it."""
     bins: dict[int, list[np.ndarray]] = {}
     best: dict[int, float] = {}
     diag: dict[tuple[int, str], list[float]] = {}
@@ -266,7 +278,9 @@ def goal_history(line: np.ndarray, records: list[dict], window: int) -> list[dic
                      "median": float(np.median(med)), "max": float(med.max()),
                      "farthest": float(pos.max()), "eval": best.get(w, float("nan")),
                      **{k.split("/")[1]: float(np.median(diag[w, k])) if (w, k) in diag
-                        else float("nan") for k in CURRICULUM_DIAGNOSTICS}})
+                        else float("nan") for k in CURRICULUM_DIAGNOSTICS},
+                     "tied": float(np.mean(tied(diag[w, BEST_P]))) if (w, BEST_P) in diag
+                     else float("nan")})
     return rows
 
 
@@ -332,11 +346,14 @@ def print_history(run_dir: str, member: int, window: int, until: int | None = No
     records = [r for r in records if until is None or int(r["env_steps"]) <= until]
     rows = goal_history(line, records, window)
     total = float(np.sum(np.linalg.norm(np.diff(line, axis=0), axis=1)))
-    names = [k.split("/")[1] for k in CURRICULUM_DIAGNOSTICS]
+    names = [k.split("/")[1] for k in CURRICULUM_DIAGNOSTICS] + ["tied"]
     extra = [n for n in names if any(np.isfinite(r[n]) for r in rows)]  # logged by the run
     print(f"curriculum goals' path positions (of {total:.0f}) per window: the rounds' median "
           "goal (its median and max over the window), the farthest goal, best eval success"
-          + (f"; the proposals' median {', '.join(extra)}" if extra else ""))
+          + (f"; the proposals' median {', '.join(n for n in extra if n != 'tied')}"
+             if extra else "")
+          + (f"; tied: the share of proposals whose best candidate's p is within {TIE_MARGIN} "
+             "of 0.5" if "tied" in extra else ""))
     print("| env steps | rounds | median goal: median | median goal: max | farthest goal |"
           " best eval success |" + "".join(f" {n} |" for n in extra)
           + "\n|---|---|---|---|---|---|" + "---|" * len(extra))
@@ -344,6 +361,17 @@ def print_history(run_dir: str, member: int, window: int, until: int | None = No
         print(f"| {r['from']:,}–{r['to']:,} | {r['rounds']} | {r['median']:.1f} | "
               f"{r['max']:.1f} | {r['farthest']:.1f} | {r['eval']:.1f} |"
               + "".join(f" {r[n]:.3g} |" for n in extra))
+    # After the first window (the pool's start, where every candidate is new): the ties, and
+    # the p of the matched goals and of the pool's worst candidate.
+    later = [r for r in records if BEST_P in r and int(r["env_steps"]) >= window]
+    if later:
+        ties = tied([r[BEST_P] for r in later])
+        medians = "".join(
+            f"; median {k.split('/')[1]} {np.median([r[k] for r in later if k in r]):.3g}"
+            for k in ("curriculum/goal_p", "curriculum/candidate_p_min")
+            if any(k in r for r in later))
+        print(f"proposals from {window:,} env steps on: {len(later)}; best candidate's p within "
+              f"{TIE_MARGIN} of 0.5 in {int(np.sum(ties))} ({np.mean(ties):.2f})" + medians)
     rounds = [r for r in records if "goals" in r]
     fb = fall_back(np.array([int(r["env_steps"]) for r in rounds]),
                    np.array([np.median(path_position(line, np.asarray(r["goals"])))

@@ -706,6 +706,8 @@ def test_probe_goal_history_by_window():
     assert rows[1]["candidate_p_max"] == pytest.approx(0.7)
     assert rows[1]["pool_to_final_min"] == pytest.approx(2.0)
     assert rows[1]["goal_v_anchored"] == pytest.approx(15.0) and np.isnan(rows[1]["goal_v"])
+    # best candidates at 0.9 and 0.5: one of the two proposals ties; none logged in window 0
+    assert rows[1]["tied"] == 0.5 and np.isnan(rows[0]["tied"])
 
 
 def test_probe_history_from_the_log_alone(tmp_path, capsys):
@@ -725,9 +727,14 @@ def test_probe_history_from_the_log_alone(tmp_path, capsys):
     (member / "config.json").write_text(json.dumps(config))
     recs = [{"env_steps": 100, "goals": wps[[2, 2]].tolist()},
             {"env_steps": 200, "goals": wps[[3, 3]].tolist(), "eval/success_rate": 0.5}]
+    # best candidates' p: the first window's is left out of the tie count; 0.515 ties, 0.47 not
+    recs += [{"env_steps": s, "curriculum/candidate_p_max": p, "curriculum/goal_p": p / 2}
+             for s, p in ((300, 0.5), (1200, 0.515), (1300, 0.47))]
     (member / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     print_history(str(tmp_path), 0, 1000)
     out = capsys.readouterr().out
+    assert ("proposals from 1,000 env steps on: 2; best candidate's p within 0.02 of 0.5 in 1 "
+            "(0.50); median goal_p 0.246\n") in out  # (0.2575 + 0.235) / 2
     median = np.median([arc[2], arc[3]])
     assert f"| 0–1,000 | 2 | {median:.1f} | {arc[3]:.1f} | {arc[3]:.1f} | 0.5 |" in out
     assert "largest fall-back" in out and ": nan at nan env steps" in out  # 2 rounds < 5
