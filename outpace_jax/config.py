@@ -10,11 +10,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 import types
 import typing
 from typing import Literal
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from outpace_jax.potential import default_margin, default_reward_max
@@ -133,6 +135,44 @@ def check_literals(obj: object) -> None:
         # `in` alone would accept 1 for True or 0.0 for 0; the allowed values are str/None
         if not any(value is a or (type(value) is type(a) and value == a) for a in allowed):
             raise ValueError(f"{name}={value!r}; choose one of {allowed}")
+
+
+def _is(hint, value) -> bool:
+    """Whether `value` has the type `hint` (int, float, bool, str, None, unions of them and
+    tuple[X, ...]); Literal and any other hint count as matching (Literals: `check_literals`).
+    numpy scalars count as their Python kinds; a bool is not an int or a float here."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_is(a, value) for a in typing.get_args(hint))
+    if hint is type(None):
+        return value is None
+    boolean = isinstance(value, (bool, np.bool_))
+    if hint is bool:
+        return boolean
+    if hint is int:
+        return isinstance(value, numbers.Integral) and not boolean
+    if hint is float:
+        return isinstance(value, numbers.Real) and not boolean
+    if hint is str:
+        return isinstance(value, str)
+    if typing.get_origin(hint) is tuple:
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return isinstance(value, tuple) and all(_is(args[0], v) for v in value)
+    return True
+
+
+def check_types(obj: object) -> None:
+    """ValueError naming the field, its value and its type for the first field of the
+    dataclass instance `obj` whose value is not of its annotated type (`_is`): e.g. a
+    `--set num_envs=4.0` or `--set eval_with_collect=1` of the benchmarks, which take any
+    Python literal."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        hint = hints[f.name]
+        if not _is(hint, value):
+            want = hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
+            raise ValueError(f"{f.name}={value!r} is not of type {want}")
 
 
 # Hidden-layer widths: tuples, one int per layer.
@@ -374,6 +414,7 @@ class TrainConfig:
         if self.env not in ENV_CONSTANTS:
             raise ValueError(f"env={self.env!r} unknown; known: {', '.join(ENV_CONSTANTS)}")
         check_literals(self)
+        check_types(self)
         positive = ("total_env_steps", "num_envs", "num_goals", "goal_every_rounds",
                     "batch_size", "buffer_capacity", "f_ensemble", "f_every",
                     "f_steps", "f_batch", "cnml_every", "cnml_points", "cnml_outer_points",

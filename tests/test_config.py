@@ -144,6 +144,26 @@ def test_width_fields_refuse_anything_but_positive_int_tuples(field, bad):
     """A width that is not a tuple of positive ints (`--set cnml_hidden=64`, a list, a zero or
     a float width) is refused at construction with the field and the value named, instead of
     failing later inside a network's init."""
-    with pytest.raises(ValueError, match=f"{field}={re.escape(repr(bad))} must be"):
+    with pytest.raises(ValueError, match=f"^{field}={re.escape(repr(bad))} (must be|is not of)"):
         TrainConfig(**{field: bad})
     TrainConfig(**{field: (3, 4)})  # and a good one is taken
+
+
+@pytest.mark.parametrize("field,bad,kind", [
+    ("num_envs", 4.0, "int"), ("num_envs", True, "int"), ("utd", "1", "float"),
+    ("eval_with_collect", 1, "bool"), ("seed_steps", 1.5, "int | None"),
+    ("critic_target_max", False, "float"), ("env_options", "timestep=0.01", "tuple[str, ...]"),
+])
+def test_fields_of_the_wrong_type_are_refused_with_field_value_and_type(field, bad, kind):
+    """The benchmarks' `--set FIELD=VALUE` takes any Python literal: a value of the wrong
+    type is refused at construction, naming the field, the value and the type, where it used to
+    pass (4.0 envs) or fail later in an unrelated place."""
+    with pytest.raises(ValueError, match=f"^{field}={re.escape(repr(bad))} is not of type "
+                                         f"{re.escape(kind)}$"):
+        TrainConfig(**{field: bad})
+
+
+def test_numpy_scalars_and_ints_pass_the_type_check():
+    """What sweeps and loaded configs hand over: numpy ints and floats, ints for floats."""
+    TrainConfig(num_envs=np.int64(4), utd=np.float32(0.5), critic_target_max=0,
+                eval_with_collect=np.bool_(True))
