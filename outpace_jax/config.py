@@ -425,13 +425,11 @@ class TrainConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be positive")
-        for name in WIDTH_FIELDS:  # e.g. `--set cnml_hidden=64` instead of (64, 64)
+        for name in WIDTH_FIELDS:  # tuples of ints by now (check_types)
             v = getattr(self, name)
-            if not (isinstance(v, tuple) and v
-                    and all(isinstance(w, int) and not isinstance(w, bool) and w >= 1
-                            for w in v)):
-                raise ValueError(f"{name}={v!r} must be a non-empty tuple of positive int "
-                                 "widths, e.g. (64, 64)")
+            if not v or min(v) < 1:
+                raise ValueError(f"{name}={v!r} must be a non-empty tuple of positive widths, "
+                                 "e.g. (64, 64)")
         for name in ("seed_steps", "bf_capacity", "post_capacity", "candidate_stride",
                      "cnml_first_step", "f_first_step"):
             v = getattr(self, name)
