@@ -35,8 +35,10 @@ if [ ! -f "$WORK/BENCHED" ]; then
     prof=""; [ -n "${PROFILE:-}" ] && prof="--profile $WORK/profile_$tag"
     timeout "$BENCH" $B --set sac_dtype=$dtype --csv "$OUT/bench_$tag.csv" $prof 2>&1 \
       | grep -v "Failed to import" > "$OUT/bench_$tag.log"
-    echo "== bench, SAC in $dtype"; grep "^seeds=" "$OUT/bench_$tag.log" \
-      || echo "(no complete member count within $BENCH s)"
+    echo "== bench, SAC in $dtype"
+    # a benchmark that completes no member count would stall the next one the same way
+    grep "^seeds=" "$OUT/bench_$tag.log" \
+      || { echo "(no complete member count within $BENCH s; the rest skipped)"; break; }
   done
   touch "$WORK/BENCHED"
 fi
