@@ -152,7 +152,7 @@ def _lift(v: np.ndarray, x: jax.Array) -> jax.Array:
     return jnp.reshape(v, (1,) * (x.ndim - 1) + (-1,))
 
 
-# Dot algorithms that XLA's CPU backend cannot run as named: refused at construction there.
+# Dot algorithms that XLA's CPU backend cannot run as named: a ValueError at construction there.
 _GPU_ONLY_PRECISIONS = {
     "TF32_TF32_F32_X3": "the CPU has no TF32 algorithm (its matmuls are float32 at 'default' "
                         "and 'highest' alike)",

@@ -140,9 +140,9 @@ def test_critic_target_bounds_must_be_an_interval(lo, hi):
 
 @pytest.mark.parametrize("field", WIDTH_FIELDS)
 @pytest.mark.parametrize("bad", [64, (), (64, 0), (64, 2.5), [64, 64], (True,)])
-def test_width_fields_refuse_anything_but_positive_int_tuples(field, bad):
+def test_width_fields_reject_anything_but_positive_int_tuples(field, bad):
     """A width that is not a tuple of positive ints (`--set cnml_hidden=64`, a list, a zero or
-    a float width) is refused at construction with the field and the value named, instead of
+    a float width) is rejected at construction with the field and the value named, instead of
     failing later inside a network's init."""
     with pytest.raises(ValueError, match=f"^{field}={re.escape(repr(bad))} (must be|is not of)"):
         TrainConfig(**{field: bad})
@@ -154,9 +154,9 @@ def test_width_fields_refuse_anything_but_positive_int_tuples(field, bad):
     ("eval_with_collect", 1, "bool"), ("seed_steps", 1.5, "int | None"),
     ("critic_target_max", False, "float"), ("env_options", "timestep=0.01", "tuple[str, ...]"),
 ])
-def test_fields_of_the_wrong_type_are_refused_with_field_value_and_type(field, bad, kind):
+def test_fields_of_the_wrong_type_are_rejected_with_field_value_and_type(field, bad, kind):
     """The benchmarks' `--set FIELD=VALUE` takes any Python literal: a value of the wrong
-    type is refused at construction, naming the field, the value and the type, where it used to
+    type is rejected at construction, naming the field, the value and the type, where it used to
     pass (4.0 envs) or fail later in an unrelated place."""
     with pytest.raises(ValueError, match=f"^{field}={re.escape(repr(bad))} is not of type "
                                          f"{re.escape(kind)}$"):

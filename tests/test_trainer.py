@@ -481,7 +481,7 @@ def test_cnml_precision_reaches_meta_nml_matmuls(precision, want):
     backend's default and the post-success exploration asks meta-NML, holds both."""
     import re
 
-    # A GPU-only algorithm is refused on the CPU at construction, but it lowers there.
+    # A GPU-only algorithm is rejected on the CPU at construction, but it lowers there.
     with mock.patch.object(jax, "default_backend", lambda: "gpu"):
         prog = Program(dataclasses.replace(TINY, cnml_precision=precision))
     st = prog.init(jax.random.PRNGKey(0), prog.default_hparams())
@@ -506,9 +506,9 @@ def test_cnml_precision_reaches_meta_nml_matmuls(precision, want):
 
 
 @pytest.mark.parametrize("precision", ["TF32_TF32_F32_X3", "BF16_BF16_F32"])
-def test_cnml_gpu_only_precisions_refused_on_cpu(precision):
+def test_cnml_gpu_only_precisions_rejected_on_cpu(precision):
     """XLA's CPU has no TF32 algorithm (a lowering would fail) and computes the bfloat16 one
-    in float32 (a run would silently not be what it says): the trainer refuses both at
+    in float32 (a run would silently not be what it says): the trainer rejects both at
     construction, naming the value."""
     if jax.default_backend() != "cpu":
         pytest.skip("only the CPU backend lacks these algorithms")
