@@ -23,7 +23,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-from outpace_jax.config import TrainConfig, resolve
+from outpace_jax.config import TrainConfig, field_types, resolve
 
 __all__ = ["CheckpointError", "SAFE_OVERRIDES", "check_config", "config_from_dict", "latest",
            "latest_meta", "load_config", "restore", "resume_config", "save", "save_config",
@@ -146,7 +146,7 @@ def config_from_dict(d: dict) -> TrainConfig:
     unknown = sorted(set(d) - known - set(_REMOVED_FIELDS))
     if unknown:
         raise ValueError(f"unknown TrainConfig fields {unknown}")
-    hints = typing.get_type_hints(TrainConfig)
+    hints = field_types(TrainConfig)
     kw = {}
     for k, v in d.items():
         if k not in known:

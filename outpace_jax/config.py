@@ -109,14 +109,21 @@ SWEEPABLE = tuple(f.name for f in dataclasses.fields(HParams))
 
 
 @functools.cache
+def field_types(cls: type) -> types.MappingProxyType:
+    """{field: type hint} of the dataclass `cls`, evaluated once: under `from __future__ import
+    annotations` the hints are strings, and evaluating them costs more than building a config."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    return types.MappingProxyType(
+        {k: v for k, v in typing.get_type_hints(cls).items() if k in names})
+
+
+@functools.cache
 def literal_fields(cls: type) -> dict[str, tuple]:
     """{field: allowed values} for every dataclass field of `cls` typed `Literal[...]` or
     `Literal[...] | None` (None then allowed too), read from the type hints, so a new Literal
     field is validated without further code."""
     out = {}
-    for name, hint in typing.get_type_hints(cls).items():
-        if name not in {f.name for f in dataclasses.fields(cls)}:
-            continue
+    for name, hint in field_types(cls).items():
         args = (hint,)
         if typing.get_origin(hint) in (typing.Union, types.UnionType):
             args = typing.get_args(hint)
@@ -166,13 +173,11 @@ def check_types(obj: object) -> None:
     dataclass instance `obj` whose value is not of its annotated type (`_is`): e.g. a
     `--set num_envs=4.0` or `--set eval_with_collect=1` of the benchmarks, which take any
     Python literal."""
-    hints = typing.get_type_hints(type(obj))
-    for f in dataclasses.fields(obj):
-        value = getattr(obj, f.name)
-        hint = hints[f.name]
+    for name, hint in field_types(type(obj)).items():
+        value = getattr(obj, name)
         if not _is(hint, value):
             want = hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")
-            raise ValueError(f"{f.name}={value!r} is not of type {want}")
+            raise ValueError(f"{name}={value!r} is not of type {want}")
 
 
 # Hidden-layer widths: tuples, one int per layer.
