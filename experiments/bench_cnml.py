@@ -59,7 +59,8 @@ def _time(fn, repeats: int) -> tuple[float, object]:
 
 def torch_predict(params, q, cx, cy, idx, cfg: cnml.CNMLConfig, mode: str, chunk: int = 128,
                   device: str | None = None):
-    """p [Q] (numpy) with PyTorch float32 (TF32 off). mode: 'loop' or 'vmap'."""
+    """p [Q] (numpy) with PyTorch float32 (TF32 off). idx [Q, 2, n_context]: each query's
+    context indices for label 0 and for label 1. mode: 'loop' or 'vmap'."""
     import torch
     from torch.func import grad, vmap
 
@@ -103,9 +104,10 @@ def torch_predict(params, q, cx, cy, idx, cfg: cnml.CNMLConfig, mode: str, chunk
         if mode == "loop":
             flat = [t for wb in ps for t in wb]
             for i in range(tq.shape[0]):
-                qi, xc, yc = tq[i], tcx[tidx[i]], tcy[tidx[i]]
+                qi = tq[i]
                 lps = []
-                for c in (0.0, 1.0):
+                for c in (0.0, 1.0):  # each label its own context set: idx [Q, 2, n_context]
+                    xc, yc = tcx[tidx[i, int(c)]], tcy[tidx[i, int(c)]]
                     label = torch.tensor(c, device=dev)
                     with torch.enable_grad():
                         leaves = [t.detach().requires_grad_() for t in flat]
@@ -123,7 +125,8 @@ def torch_predict(params, q, cx, cy, idx, cfg: cnml.CNMLConfig, mode: str, chunk
             res = torch.stack(out)
         else:
             labels = torch.tensor([0.0, 1.0], device=dev)
-            f = vmap(vmap(one, in_dims=(None, None, None, None, 0)),
+            # inner vmap over the two labels, each with its own context set
+            f = vmap(vmap(one, in_dims=(None, None, 0, 0, 0)),
                      in_dims=(None, 0, 0, 0, None))
             for i in range(0, tq.shape[0], chunk):
                 sl = slice(i, i + chunk)

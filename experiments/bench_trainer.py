@@ -8,17 +8,17 @@
     python -m experiments.bench_trainer --env AntUMaze --preset official --seeds 5 \
         --steps 1000000 --set num_envs=20 --compile-threads 1,16   # compilation only
 
-For each seed count S the script builds the trainer's `Runner` (vmapped over S members when
-S > 1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
-piece of a round — propose, collect (E·T env steps), `sac_updates(n)` with n = utd·E·T, one
-f_φ block, one meta-NML epoch, evaluation — as the best of `--repeats` calls after a warm-up
-call (compile time reported separately). The last columns project a whole run from the
-reference schedule (`calls_per_round`): per round 1 / goal_every_rounds proposals, 1 collect,
-n SAC updates, E·T/f_every f_φ blocks, E·T/cnml_every meta-NML epochs, E·T/eval_every
-evaluations (at most 1; with `--set eval_with_collect=True` as that share of the collects,
-which run the evaluation's episodes in their own batch: row "collect+eval"; the form not in
-use is timed too, at weight 0; with `--set interleave_updates=True` the collects make the
-round's SAC updates, and the row "sac x<n>" is left out). `--set FIELD=VALUE` overrides any
+For each seed count S the script builds the trainer's `Runner` (vmapped over S members when S >
+1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
+piece of a round — propose, collect (E·T env steps), `sac_updates(n)` with n = utd·E·T, one f_φ
+block, one meta-NML epoch, evaluation — as the best of `--repeats` calls after a warm-up call,
+each piece compiled ahead of it (columns compile_s, first_s). The last columns project a whole
+run from the reference schedule (`calls_per_round`): per round 1 / goal_every_rounds proposals,
+1 collect, n SAC updates, E·T/f_every f_φ blocks, E·T/cnml_every meta-NML epochs,
+E·T/eval_every evaluations (at most 1; with `--set eval_with_collect=True` as that share of the
+collects, which run the evaluation's episodes in their own batch: row "collect+eval"; the form
+not in use is timed too, at weight 0; with `--set interleave_updates=True` the collects make
+the round's SAC updates, and the row "sac x<n>" is left out). `--set FIELD=VALUE` overrides any
 TrainConfig field; `--profile DIR` traces one more call of each piece. `--compile-threads`
 times instead `Runner.precompile` of every piece the run calls, per thread count.
 """
@@ -41,8 +41,21 @@ from outpace_jax.config import HParams, TrainConfig, cpu_smoke, resolve
 from outpace_jax.trainer import Program, Runner, horizon, sac_updates_per_round
 
 
+def _compiled(fn, state):
+    """(fn compiled for state ahead of its first call, seconds). "compiled" is printed at once,
+    so that a run stopped by a time limit shows whether compilation or the call did not
+    finish. A fn that is not jitted comes back as it is (0 s: its first call compiles)."""
+    if not hasattr(fn, "lower"):
+        return fn, 0.0
+    t0 = time.perf_counter()
+    fn = fn.lower(state).compile()
+    seconds = time.perf_counter() - t0
+    print(f"    compiled in {seconds:.1f} s", flush=True)
+    return fn, seconds
+
+
 def _timed(fn, state, repeats):
-    """(state, compile+first call s, best call s). fn donates its state argument."""
+    """(state, first call s, best call s). fn donates its state argument."""
     t0 = time.perf_counter()
     state, out = fn(state)
     jax.block_until_ready((state, out))
@@ -167,14 +180,17 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
         if per == 0.0 and key not in ("evaluate", "collect_evaluate"):
             continue
         print(f"  {name} ...", flush=True)  # a time-limited run shows where it stopped
+        fn, compile_s = _compiled(fn, state)
         state, first, best = _timed(fn, state, repeats)
         if profile_dir:
             trace_dir = f"{profile_dir}/{seeds}_{name.split()[0]}"
             state = profile_trace.profile_step(fn, state, trace_dir)
-        r = {"piece": name, "seeds": seeds, "first_s": first, "call_ms": best * 1e3,
+        r = {"piece": name, "seeds": seeds, "compile_s": compile_s, "first_s": first,
+             "call_ms": best * 1e3,
              "per_round": per, "round_ms": best * 1e3 * per}
         # printed at once: a run stopped by a time limit keeps the pieces it timed
-        print(f"{r['piece']:<12} {r['seeds']:>5} {r['first_s']:>8.2f} {r['call_ms']:>10.2f} "
+        print(f"{r['piece']:<12} {r['seeds']:>5} {r['compile_s']:>9.2f} {r['first_s']:>8.2f} "
+              f"{r['call_ms']:>10.2f} "
               f"{r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)
         rows.append(r)
     return rows
@@ -221,8 +237,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       f"{r['compile_s']:>9.1f}", flush=True)
         return rows
     dev = f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}"
-    head = (f"{'piece':<12} {'seeds':>5} {'first_s':>8} {'call_ms':>10} {'per_round':>9} "
-            f"{'round_ms':>10}")
+    head = (f"{'piece':<12} {'seeds':>5} {'compile_s':>9} {'first_s':>8} {'call_ms':>10} "
+            f"{'per_round':>9} {'round_ms':>10}")
     rows = []
     per_round = config.num_envs * horizon(config)
     for s in seed_list:
@@ -230,7 +246,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         print("-" * len(head))
         got = bench(config, s, args.repeats, args.profile)
         round_s = sum(r["round_ms"] for r in got) / 1e3
-        compile_s = sum(r["first_s"] for r in got)
+        compile_s = sum(r["compile_s"] + r["first_s"] for r in got)
         run_s = round_s * args.steps / per_round
         print(f"seeds={s}: {round_s * 1e3:.1f} ms per round of {per_round} env steps → "
               f"{args.steps:,} env steps in {run_s:.0f} s (+ ≈{compile_s:.0f} s compile); "

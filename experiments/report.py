@@ -121,11 +121,17 @@ def band_exit(rows: list[dict], run: int = BAND_RUN) -> int | None:
     return None
 
 
-def round_time(records: list[dict]) -> tuple[float, int] | None:
-    """(median seconds, env steps per member) of a member's rounds, from consecutive rounds'
-    wall_s and env_steps in its `load_records` (a sweep logs the program's clock, the same for
-    every member). The median leaves out the first round's compilation and a resumed call's
-    reload. None with fewer than two rounds, or rounds of differing env steps."""
+STALL = 10.0  # a round this many times the median or longer is a compilation or a reload
+
+
+def round_time(records: list[dict]) -> tuple[float, float, int] | None:
+    """(median seconds, mean seconds, env steps per member) of a member's rounds, from
+    consecutive rounds' wall_s and env_steps in its `load_records` (a sweep logs the program's
+    clock, the same for every member). The median is a typical round; the mean also counts the
+    rounds that train meta-NML or propose, and so gives the run's throughput. Both leave out
+    the first round's compilation, and the mean every round of `STALL` × the median or longer
+    (a later piece's first compilation, a resumed call's reload). None with fewer than two
+    rounds, or rounds of differing env steps."""
     rounds, seen = [], set()
     for r in records:  # a round's first record (a log may add its evaluation as another)
         if not r.get("final") and "wall_s" in r and r["env_steps"] not in seen:
@@ -137,7 +143,8 @@ def round_time(records: list[dict]) -> tuple[float, int] | None:
     ds = set(np.diff([int(r["env_steps"]) for r in rounds]).tolist())
     if len(ds) != 1:
         return None
-    return float(np.median(dt)), ds.pop()
+    med = float(np.median(dt))
+    return med, float(np.mean(dt[dt < STALL * med])), ds.pop()
 
 
 def median_steps(steps: list[int | None]) -> float:
@@ -206,10 +213,12 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
     lines += ["", f"Seeds reaching 0.9: {len(reached)} / {len(table)}; median steps to 0.9: "
               + (f"{med:,.0f}" if np.isfinite(med) else "not reached by half the seeds")]
     if timing:
-        sec, per = timing
-        lines += ["", f"Median round: {sec:.2f} s for {per:,} env steps per member, "
-                  f"{len(members) * per / sec:,.0f} member env steps/s over {len(members)} "
-                  "members (the sweep's clock, compilation and reloads left out)."]
+        med, mean, per = timing
+        n = len(members)
+        lines += ["", f"Rounds of {per:,} env steps per member: median {med:.2f} s, mean "
+                  f"{mean:.2f} s, so {n * per / mean:,.0f} member env steps/s over {n} members "
+                  f"(the sweep's clock; compilation and reloads, rounds of {STALL:.0f}× the "
+                  "median or longer, left out)."]
     with open(os.path.join(out, "summary.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     _plot(curves, os.path.join(out, "curves.png"), label)

@@ -54,18 +54,23 @@ def test_report_write_tables_a_sweep(tmp_path):
     text = (tmp_path / "out" / "summary.md").read_text()
     assert "Seeds reaching 0.9: 1 / 2" in text and "not reached by half the seeds" in text
     # rounds 1 s apart, 1,000 env steps per member each, 2 members
-    assert "Median round: 1.00 s for 1,000 env steps per member, 2,000 member env steps/s " \
-           "over 2 members" in text
+    assert "Rounds of 1,000 env steps per member: median 1.00 s, mean 1.00 s, so 2,000 member " \
+           "env steps/s over 2 members" in text
 
 
-def test_round_time_is_the_median_round_of_the_program_clock():
+def test_round_time_is_the_median_and_mean_round_of_the_program_clock():
     rec = lambda s, w, **k: {"env_steps": s, "wall_s": w, **k}  # noqa: E731
     # compilation before the first round's end, a resume's reload between 3,000 and 4,000,
     # an evaluation logged as a record of its own, and the run's final evaluation
     records = [rec(1000, 40.0), rec(2000, 42.5), rec(2000, 42.7, **{"eval/success_rate": 0}),
                rec(3000, 45.0), rec(4000, 90.0), rec(5000, 92.5),
                rec(5000, 99.0, final=True, **{"eval/success_rate": 0})]
-    assert report.round_time(records) == (2.5, 1000)  # Δ wall: 2.5, 2.5, 45, 2.5
+    # Δ wall: 2.5, 2.5, 45 (the reload: left out of the mean), 2.5
+    assert report.round_time(records) == (2.5, 2.5, 1000)
+    # a meta-NML round 4× the typical one counts in the mean: Δ wall 1, 1, 4, 1, 1
+    walls = [10.0, 11.0, 12.0, 16.0, 17.0, 18.0]
+    assert report.round_time([rec(1000 * (i + 1), w) for i, w in enumerate(walls)]) \
+        == (1.0, 1.6, 1000)
     assert report.round_time(records[:1]) is None
     assert report.round_time([rec(1000, 1.0), rec(2000, 2.0), rec(4000, 3.0)]) is None
 
