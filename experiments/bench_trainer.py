@@ -8,8 +8,8 @@
     python -m experiments.bench_trainer --env AntUMaze --preset official --seeds 5 \
         --steps 1000000 --set num_envs=20 --compile-threads 1,16   # compilation only
 
-For each seed count S the script builds the trainer's `Runner` (vmapped over S members when S >
-1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
+For each seed count S the script builds the trainer's `Runner` (vmapped over S members when
+S > 1), fills the buffers with two random-action rounds and one meta-NML epoch, then times every
 piece of a round — propose, collect (E·T env steps), `sac_updates(n)` with n = utd·E·T, one f_φ
 block, one meta-NML epoch, evaluation — as the best of `--repeats` calls after a warm-up call,
 each piece compiled ahead of it (columns compile_s, first_s). The last columns project a whole
