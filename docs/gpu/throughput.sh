@@ -8,7 +8,8 @@
 #    (every 20 episodes, as the reference), the evaluations inside the collects, 255-point
 #    outer sets; SAC in bfloat16, then in float32. XLA's default command buffers: with while
 #    loops and conditionals in CUDA graphs as well, the 1-member benchmark did not finish its
-#    first piece (propose) within 330 s on an H200, in either precision.
+#    first piece (propose) within 330 s on an H200, in either precision; with the default ones
+#    every piece compiled in 4-20 s on an H100 (docs/gpu/logs/h100_throughput.log).
 # 2. The real sweep: the bfloat16 setting, 16 members to 300k env steps each, as one detached
 #    process (docs/gpu/maze_repro.sh with SEEDS=16 and DETACH), loops in CUDA graphs (the
 #    setting of every sweep in docs/RESULTS.md).
