@@ -186,12 +186,10 @@ def bench(config: TrainConfig, seeds: int, repeats: int, profile_dir: str | None
             trace_dir = f"{profile_dir}/{seeds}_{name.split()[0]}"
             state = profile_trace.profile_step(fn, state, trace_dir)
         r = {"piece": name, "seeds": seeds, "compile_s": compile_s, "first_s": first,
-             "call_ms": best * 1e3,
-             "per_round": per, "round_ms": best * 1e3 * per}
+             "call_ms": best * 1e3, "per_round": per, "round_ms": best * 1e3 * per}
         # printed at once: a run stopped by a time limit keeps the pieces it timed
         print(f"{r['piece']:<12} {r['seeds']:>5} {r['compile_s']:>9.2f} {r['first_s']:>8.2f} "
-              f"{r['call_ms']:>10.2f} "
-              f"{r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)
+              f"{r['call_ms']:>10.2f} {r['per_round']:>9.3f} {r['round_ms']:>10.2f}", flush=True)
         rows.append(r)
     return rows
 

@@ -268,7 +268,8 @@ class TrainConfig:
     # "TF32_TF32_F32_X3" (GPU only), three TF32 passes, within 7.4e-6 of the PyTorch float32
     # loop in the prediction benchmark at a fraction of "highest"'s cost (docs/RESULTS.md); or
     # "BF16_BF16_F32", one bfloat16 pass with float32 accumulation, the cheapest on the GPU's
-    # tensor cores and the least accurate (a throughput lever to be measured, not a default).
+    # tensor cores and the least accurate (on an H100: the epoch 20% shorter, p up to 8.4e-3
+    # from float32, docs/RESULTS.md; an option, not a default).
     cnml_precision: Literal["default", "highest", "TF32_TF32_F32_X3", "BF16_BF16_F32"] = "default"
     # Per class in the finetune context of each p_CNML call (reference: a fresh set of
     # 1,024 G+ samples with replacement and 1,024 main-buffer achieved goals per call, from
