@@ -16,16 +16,18 @@
 # name() below) and the next invocation with the same WORK resumes it; finished ones are
 # skipped (DONE marker); compiled programs are cached in $WORK/jax_cache. EXTRA is passed on
 # to every sweep.
-# Output under $OUT (default runs/gpu): card.txt, one log per program and sw.tgz with every
-# member's metrics, config and the summaries, re-packed every 20 s; at the end jax_cache.tgz,
-# the compiled programs (over 15 MiB in parts jax_cache.tgz.00, .01, … of 15 MiB, at most 4,
-# so that each comes back from a machine that returns files of up to 16 MiB).
+# Output under $OUT (default runs/gpu): card.txt, and logs.tgz with one log per program (the
+# logs themselves in WORK, appended to by every invocation) and sw.tgz with every member's
+# metrics, config and the summaries, both re-packed every 20 s; at the end jax_cache.tgz, the
+# compiled programs (over 15 MiB in parts jax_cache.tgz.00, .01, … of 15 MiB, at most 4, so
+# that each comes back from a machine that returns files of up to 16 MiB; CACHE_OUT=0 leaves
+# it out). Seven files at most, whatever the number of programs.
 # DETACH=SECONDS starts the programs as detached processes (setsid) that outlive this
 # script, each with that time limit for its whole run (compilation included); the script then
 # watches them until END and returns, leaving them running. A later invocation with the same
 # WORK finds them running (their PID file in WORK) and watches again, so one program of 1M
 # Ant steps runs as one process (one compilation, no checkpoint reloads) across several
-# invocations of END seconds each. Their logs stay in WORK and are copied to OUT.
+# invocations of END seconds each.
 # CACHE_IN=path/to/jax_cache.tgz (or its parts' common name) unpacks such an archive into the
 # cache first, so that a fresh machine with the same card type skips the
 # compiles of the same programs (same code, RUNS and EXTRA; a sweep with --compile-threads,
@@ -87,7 +89,7 @@ running() { [ -f "$1/PID" ] && kill -0 "$(cat "$1/PID")" 2>/dev/null; }
 sync_out() {
   (cd "$WORK" && find . \( -name metrics.jsonl -o -name metrics.csv -o -name 'summary.*' \
     -o -name curves.png -o -name config.json -o -name hparams.json \) | tar -czf "$OUT/sw.tgz" -T -)
-  [ -n "${DETACH:-}" ] && for log in "$WORK"/*.log; do [ -e "$log" ] && cp "$log" "$OUT/"; done
+  (cd "$WORK" && find . -maxdepth 1 -name '*.log' | tar -czf "$OUT/logs.tgz" -T -)
 }
 i=0
 dirs=()
@@ -105,8 +107,7 @@ for run in "${todo[@]}"; do
   fi
   dirs+=("$dir")
   if running "$dir"; then echo "$n: running since an earlier call, watched"; continue; fi
-  log="$OUT/$n.log"
-  [ -n "${DETACH:-}" ] && log="$WORK/$n.log"
+  log="$WORK/$n.log"
   cmd="env $gpu XLA_PYTHON_CLIENT_MEM_FRACTION=$FRAC timeout $((LIMIT + 90)) python -m experiments.sweep \
      --env $env --preset $preset --seeds ${SEEDS:-5} --total-env-steps $steps \
      --eval-every 2000 --buffer-capacity 1000000 --cnml-outer-points 255 \
@@ -134,7 +135,7 @@ else
   wait
 fi
 sync_out
-if (cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .); then
+if [ "${CACHE_OUT:-1}" != 0 ] && (cd "$JAX_COMPILATION_CACHE_DIR" && tar -czf "$OUT/jax_cache.tgz" .); then
   size=$(stat -c %s "$OUT/jax_cache.tgz")
   if [ "$size" -gt 62914560 ]; then
     echo "jax_cache.tgz: $size bytes, more than 4 parts of 15 MiB; not kept"; rm -f "$OUT/jax_cache.tgz"
@@ -146,5 +147,5 @@ for run in "${todo[@]}"; do
   IFS=: read -r env preset steps cur flags <<< "$run"
   n=$(name "$env" "$preset" "$cur" "$flags")
   echo "== $n"; running "$WORK/$n" && echo "(still running)"
-  tr '\r' '\n' < "$OUT/$n.log" | grep -v "warp" | tail -n 9
+  tr '\r' '\n' < "$WORK/$n.log" | grep -v "warp" | tail -n 9
 done

@@ -16,7 +16,7 @@
 # BENCH (default 280) caps each benchmark's seconds, END (default 585) the invocation, DETACH
 # (default 900) the sweep's whole run; PROFILE=1 traces each piece once more (`--profile`; its
 # table of where the device time goes is printed into the benchmark's log). Output under $OUT
-# (default runs/gpu): card.txt, bench_bf16.{log,csv}, bench_fp32.{log,csv}, the sweep's log and
+# (default runs/gpu): card.txt, bench_bf16.{log,csv}, bench_fp32.{log,csv}, the sweep's logs.tgz and
 # sw.tgz (maze_repro.sh). The roofline of the benchmarked pieces needs no GPU:
 #   python -m experiments.roofline --seeds 1,16 --preset official --times bench_bf16.csv \
 #     --set sac_dtype=bfloat16 plus the --set options of SETTING below
