@@ -27,7 +27,7 @@ the best candidate's, and the pool's nearest approach to the final goal), the la
 fall-back and the share of goals in the goal box's corner pockets (`--until N`: over the first
 N env steps only); it reads the member's
 metrics.jsonl and config.json alone (no checkpoint needed, so it also works on a running
-sweep), or the <member>.history.jsonl and config.json of a folder that `experiments.report`
+sweep), or the <member>.history.jsonl.gz and config.json of a folder that `experiments.report`
 wrote (RUN_DIR such a folder, e.g. docs/results/AntUMaze/…).
 `--rewards` prints instead where SAC's positive rewards come from: on main-buffer rows drawn as
 SAC draws them (HER-relabelled), per goal position along the corridor, f_φ on (s′, g) and on
@@ -320,7 +320,7 @@ def corner_shares(goals: np.ndarray, low: np.ndarray, high: np.ndarray,
 def history_source(run_dir: str, member: int) -> tuple[TrainConfig, list[dict]]:
     """The config and the log records of member `member` of a sweep directory (its members'
     metrics.jsonl and config.json), or of a folder that `experiments.report` wrote (its
-    <member>.history.jsonl files and config.json)."""
+    <member>.history.jsonl.gz files and config.json)."""
     logs = member_dirs(run_dir)  # a sweep: one directory per member
     names = logs or sorted(f for f in os.listdir(run_dir) if f.endswith(HISTORY_SUFFIX))
     if not 0 <= member < len(names):

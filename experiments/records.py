@@ -4,6 +4,7 @@ plotting here, so that a sweep's summaries need no matplotlib."""
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 
@@ -48,7 +49,8 @@ CURRICULUM_DIAGNOSTICS = ("curriculum/goal_p", "curriculum/candidate_p_max",
                           "curriculum/candidate_v_anchored_max",
                           "curriculum/pool_to_final_min")
 HISTORY_KEYS = ("goals", "eval/success_rate", *CURRICULUM_DIAGNOSTICS)
-HISTORY_SUFFIX = ".history.jsonl"
+# gzip: the committed result folders hold one per member, ≈ 10× smaller so.
+HISTORY_SUFFIX = ".history.jsonl.gz"
 
 
 def history_records(records: list[dict], decimals: int = 3) -> list[dict]:
@@ -66,5 +68,13 @@ def history_records(records: list[dict], decimals: int = 3) -> list[dict]:
 
 
 def load_jsonl(path: str) -> list[dict]:
-    with open(path) as f:
+    """The records of a JSON-lines file, gzip-compressed where its name ends in .gz."""
+    with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def write_jsonl_gz(path: str, records: list[dict]) -> None:
+    """`records` as compact JSON lines, gzip-compressed with neither time stamp nor file name in
+    the header, so that the same records give the same bytes."""
+    with open(path, "wb") as raw, gzip.GzipFile("", "wb", fileobj=raw, mtime=0) as z:
+        z.write("".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records).encode())

@@ -16,10 +16,10 @@ OUT_DIR:
   diverges; summary.md gives the first evaluation above it, `band_exit`);
 - curriculum.png: each seed's training goals on the maze map / the table, coloured by env steps
   (paper Fig. 3), from the goals the sweep logs every round and the env's map;
-- <member>.history.jsonl (each round's goals, the evaluations and the proposals' diagnostics:
-  `records.history_records`) and config.json (the run's config), from which
-  `experiments.probe_curriculum OUT_DIR --history N` reads the curriculum's course as it does
-  from the sweep's own logs.
+- <member>.history.jsonl.gz (gzip-compressed JSON lines: each round's goals, the evaluations
+  and the proposals' diagnostics, `records.history_records`) and config.json (the run's
+  config), from which `experiments.probe_curriculum OUT_DIR --history N` reads the
+  curriculum's course as it does from the sweep's own logs.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from experiments.records import (
     history_records,
     load_records,
     logged_goals,
+    write_jsonl_gz,
 )
 
 COLUMNS = ("env_steps", "wall_s", "eval/success_rate", "eval/final_dist", "eval/goal_to_final",
@@ -183,9 +184,7 @@ def write(sweep_dir: str, out: str, label: str) -> list[dict]:
         records = load_records(os.path.join(sweep_dir, m))
         timing = timing or round_time(records)
         goals[m] = logged_goals(records)
-        with open(os.path.join(out, m + HISTORY_SUFFIX), "w") as f:
-            f.writelines(json.dumps(r, separators=(",", ":")) + "\n"
-                         for r in history_records(records))
+        write_jsonl_gz(os.path.join(out, m + HISTORY_SUFFIX), history_records(records))
         rows = member_rows(records)
         if not rows:
             continue

@@ -752,6 +752,7 @@ def test_probe_history_from_a_report_folder(tmp_path, capsys):
     probe prints from it what it prints from the sweep's own logs, and the history keeps the
     goals, evaluations and proposal diagnostics only (goals rounded to 3 decimals)."""
     import dataclasses
+    import gzip
     import json
 
     from experiments import report
@@ -774,7 +775,8 @@ def test_probe_history_from_a_report_folder(tmp_path, capsys):
         (sweep / m / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
     out = tmp_path / "report"
     report.write(str(sweep), str(out), "t")
-    hist = [json.loads(line) for line in (out / "000_default_s0.history.jsonl").open()]
+    with gzip.open(out / "000_default_s0.history.jsonl.gz", "rt") as f:
+        hist = [json.loads(line) for line in f]
     assert len(hist) == 12 and {k for r in hist for k in r} == {
         "env_steps", "goals", "curriculum/goal_p", "eval/success_rate"}
     assert hist[0]["goals"] == wps[[1, 1]].tolist()  # 1e-4 rounded away
