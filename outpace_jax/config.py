@@ -343,6 +343,9 @@ class TrainConfig:
     # (True: one δ over the N candidates for all K goals; False: goal k weighs the N at a start of
     # its own, as the authors' per-episode draw does)
     vds_start_per_candidate: bool = True  # VDS: a fresh start per candidate (CURROT) [False]
+    # (False: uniform on the whole goal box, walls included, as CURROT's teacher draws its
+    # contexts; True keeps every proposed goal in free space, as the other free-space samplers)
+    vds_free_candidates: bool = True  # VDS: candidates (and the first goals) in free cells only
     # ALP-GMM (Portelas et al. 2019). The OUTPACE appendix runs it with the defaults of the CURROT
     # code (github.com/psclklnk/currot, its ALP-GMM teacher as the maze experiment sets it up for
     # SAC: AG_FIT_RATE 200, AG_P_RAND 0.2, AG_MAX_SIZE 500, the teacher's own defaults

@@ -95,6 +95,7 @@ def test_defaults_are_currots_maze_setting():
         (5, 1000, 5e-4, 1.0, 1)
     assert (c.vds_hidden, c.vds_activation) == ((128, 128, 128), "tanh")
     assert (c.vds_clip, c.vds_sampled_action, c.vds_start_per_candidate) == (False, True, True)
+    assert c.vds_free_candidates  # not CURROT's (the whole box): proposed goals stay free
 
 
 @pytest.mark.parametrize("field,value", [("vds_ensemble", 1), ("vds_candidates", 0),
@@ -352,6 +353,31 @@ def test_goals_are_free_cells_of_the_u_maze(vds_program, vds_states):
     assert np.all((goals >= lo) & (goals <= hi))
     assert _free_numpy(layout, goals, uniform.FREE_MARGIN).all()
     assert len(np.unique(goals, axis=0)) > VDS_TINY.num_goals
+
+
+def test_box_candidates_include_the_walls(vds_states):
+    """`vds_free_candidates=False` (CURROT's teacher): the candidates are uniform on the whole
+    goal box, so a share of them lies in wall cells (the independent wall-cell loop; the free
+    sampler's share is 0, above), and every proposed goal is one of them, in the box."""
+    prog = Program(dataclasses.replace(VDS_TINY, vds_free_candidates=False))
+    state = jax.device_put(vds_states[0])
+    new, _ = jax.jit(prog.propose)(state)
+    _, _, k_cand, _, _ = jax.random.split(state.rng, 5)
+    lo, hi = uniform.goal_box(prog)
+    cand = np.asarray(uniform.sample_free(k_cand, VDS_TINY.vds_candidates, lo, hi, None))
+    in_wall = ~_free_numpy(prog.env.layout, cand, uniform.FREE_MARGIN)
+    box = np.asarray(jax.random.uniform(jax.random.PRNGKey(9), (4000, 2), minval=lo, maxval=hi))
+    wall_share = 1.0 - _free_numpy(prog.env.layout, box, uniform.FREE_MARGIN).mean()
+    assert wall_share > 0.2  # the U maze's walls and margins: a share the draws must show
+    sd = np.sqrt(wall_share * (1 - wall_share) / len(cand))
+    assert abs(in_wall.mean() - wall_share) < 4 * sd, (in_wall.mean(), wall_share)
+    goals = np.asarray(new.goals)
+    assert np.all((goals >= lo) & (goals <= hi))
+    assert np.min(np.linalg.norm(goals[:, None] - cand[None], axis=-1), axis=1).max() < 1e-6
+    for _ in range(3):  # and the proposals themselves put goals in the walls
+        new, _ = jax.jit(prog.propose)(new)
+        goals = np.concatenate([goals, np.asarray(new.goals)])
+    assert (~_free_numpy(prog.env.layout, goals, uniform.FREE_MARGIN)).mean() > 0.1
 
 
 @pytest.fixture(scope="module")

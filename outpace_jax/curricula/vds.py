@@ -22,7 +22,8 @@ Every `vds_target_every` updates each target moves to Q̄_e ← (1 − τ) Q̄_e
 τ = 1 after every update, makes Q̄_e the member itself as it was before the step: CURROT has no
 target network and takes its TD target from the ensemble without gradient.
 
-A proposal draws N candidate goals c_n uniform on the free goal space (`uniform.sample_free`),
+A proposal draws N candidate goals c_n uniform on the free goal space (`uniform.sample_free`;
+on the whole goal box, walls included, with `vds_free_candidates=False`, as CURROT's teacher),
 fresh resets s₀, and the disagreement δ = std_e Q_e(s₀, π(s₀, c), c) (population std, of the
 clipped values when `vds_clip`):
 
@@ -52,7 +53,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import flax.linen as nn
@@ -211,6 +212,12 @@ def member_net(program: Program) -> Member:
     return Member(tuple(cfg.vds_hidden), cfg.vds_activation, program.sac_config.matmul_dtype)
 
 
+def candidate_test(program: Program) -> Callable[[jax.Array], jax.Array] | None:
+    """The free-space test the candidates must pass: the env's (`free_test`), or None (the whole
+    goal box) when `vds_free_candidates` is off."""
+    return free_test(program.env) if program.config.vds_free_candidates else None
+
+
 @dataclasses.dataclass(frozen=True)
 class VDS(Curriculum):
     name: str = "vds"
@@ -225,7 +232,7 @@ class VDS(Curriculum):
         cs = ensemble_init(k_net, member_net(program), program.env.observation_size, program.A,
                            cfg.vds_ensemble, cfg.vds_lr)
         low, high = goal_box(program)
-        return cs, sample_free(k_goal, cfg.num_goals, low, high, free_test(program.env))
+        return cs, sample_free(k_goal, cfg.num_goals, low, high, candidate_test(program))
 
     def learn(self, program: Program, state: TrainState, batches: sac.Transition,
               rng: jax.Array) -> tuple[TrainState, dict]:
@@ -257,7 +264,7 @@ class VDS(Curriculum):
         K, N, D, G = cfg.num_goals, cfg.vds_candidates, program.O, program.G  # D: raw obs width
         rng, k_reset, k_cand, k_act, k_pick = jax.random.split(state.rng, 5)
         low, high = goal_box(program)
-        cand = sample_free(k_cand, N, low, high, free_test(env))  # [N, G]
+        cand = sample_free(k_cand, N, low, high, candidate_test(program))  # [N, G]
         if cfg.vds_start_per_candidate:
             start = jax.vmap(env.reset)(jax.random.split(k_reset, N))
             raw, ag0 = start.obs[None, :, :D], start.info["achieved_goal"][None]  # [1, N, ·]
