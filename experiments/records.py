@@ -56,7 +56,8 @@ HISTORY_SUFFIX = ".history.jsonl.gz"
 def history_records(records: list[dict], decimals: int = 3) -> list[dict]:
     """Of `load_records`' records, those holding any of `HISTORY_KEYS`, with env_steps and those
     keys only (goals rounded to `decimals`): each round's goals, evaluations and proposal
-    diagnostics in ≈ 100 KB per 150 rounds of 20 goals, where metrics.jsonl takes ≈ 400 KB."""
+    diagnostics in ≈ 100 KB per 150 rounds of 20 goals (≈ 10 KB gzip-compressed), where
+    metrics.jsonl takes ≈ 400 KB."""
     out = []
     for rec in records:
         kept = {k: rec[k] for k in HISTORY_KEYS if k in rec}

@@ -777,6 +777,8 @@ def test_probe_history_from_a_report_folder(tmp_path, capsys):
     report.write(str(sweep), str(out), "t")
     with gzip.open(out / "000_default_s0.history.jsonl.gz", "rt") as f:
         hist = [json.loads(line) for line in f]
+    # RFC 1952 header: no flags (so no file name) and MTIME 0, the same bytes for the same records
+    assert (out / "000_default_s0.history.jsonl.gz").read_bytes()[3:8] == bytes(5)
     assert len(hist) == 12 and {k for r in hist for k in r} == {
         "env_steps", "goals", "curriculum/goal_p", "eval/success_rate"}
     assert hist[0]["goals"] == wps[[1, 1]].tolist()  # 1e-4 rounded away
