@@ -360,8 +360,9 @@ def test_box_candidates_include_the_walls(vds_states):
     goal box, so a share of them lies in wall cells (the independent wall-cell loop; the free
     sampler's share is 0, above), and every proposed goal is one of them, in the box."""
     prog = Program(dataclasses.replace(VDS_TINY, vds_free_candidates=False))
+    propose = jax.jit(prog.propose)
     state = jax.device_put(vds_states[0])
-    new, _ = jax.jit(prog.propose)(state)
+    new, _ = propose(state)
     _, _, k_cand, _, _ = jax.random.split(state.rng, 5)
     lo, hi = uniform.goal_box(prog)
     cand = np.asarray(uniform.sample_free(k_cand, VDS_TINY.vds_candidates, lo, hi, None))
@@ -375,7 +376,7 @@ def test_box_candidates_include_the_walls(vds_states):
     assert np.all((goals >= lo) & (goals <= hi))
     assert np.min(np.linalg.norm(goals[:, None] - cand[None], axis=-1), axis=1).max() < 1e-6
     for _ in range(3):  # and the proposals themselves put goals in the walls
-        new, _ = jax.jit(prog.propose)(new)
+        new, _ = propose(new)
         goals = np.concatenate([goals, np.asarray(new.goals)])
     assert (~_free_numpy(prog.env.layout, goals, uniform.FREE_MARGIN)).mean() > 0.1
 
